@@ -1,0 +1,157 @@
+"""Estimation configuration: frozen pydantic models, units in field names, loaded from TOML.
+
+The thesis's Table 5.2 values are the defaults of the urban canyon (artificial pose); scenario files set
+their own. A misspelt key is an error naming the key and the file (extra="forbid").
+The simulation part of a scenario lives in georef_fg.sim.config (ScenarioConfig composes both).
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from georef_fg.errors import ConfigError
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class InitialSigmas(_Frozen):
+    """Sigma_xx,0: standard deviations of the initial state (Table 5.2)."""
+
+    position_m: float = Field(0.5, gt=0)
+    orientation_deg: float = Field(0.2, gt=0)
+    velocity_mps: float = Field(1.0, gt=0)
+    angular_velocity_degps: float = Field(1.0, gt=0)
+
+
+class ProcessNoise(_Frozen):
+    """Sigma_ww: process noise per epoch (Table 5.2); `form` = "diagonal" (thesis) or "white_acceleration"."""
+
+    position_m: float = Field(0.002, gt=0)
+    orientation_deg: float = Field(0.002, gt=0)
+    velocity_mps: float = Field(0.005, gt=0)
+    angular_velocity_degps: float = Field(0.005, gt=0)
+    plane: float = Field(1e-5, gt=0)
+    form: Literal["diagonal", "white_acceleration"] = "diagonal"
+
+
+class MeasurementNoise(_Frozen):
+    """Sigma_ll: laser points (building model / DTM) and pose information (Table 5.2)."""
+
+    sigma_ls_model_m: float = Field(0.20, gt=0)
+    sigma_ls_dtm_m: float = Field(0.30, gt=0)
+    sigma_position_m: float = Field(1.0, gt=0)
+    sigma_orientation_deg: float = Field(5.0, gt=0)
+
+
+class AssignmentConfig(_Frozen):
+    """Points -> planes (METHOD.md section 5). Gate = k_sigma * sigma(predicted point) + allowance."""
+
+    voxel_size_m: float = Field(0.25, gt=0)
+    gate_k_sigma: float = Field(3.0, gt=0)
+    generalisation_allowance_m: float = Field(0.15, ge=0)
+    max_gate_m: float = Field(1.0, gt=0)
+    polygon_buffer_m: float = Field(0.2, ge=0)
+    min_points_per_plane: int = Field(5, ge=1)
+    mad_k: float = Field(3.0, gt=0)
+    use_roofs: bool = False
+    use_dtm: bool = True
+    dtm_gate_m: float = Field(0.5, gt=0)
+    min_dtm_points_per_cell: int = Field(3, ge=1)
+
+
+class ConstraintConfig(_Frozen):
+    """Constraint facades: plane states with |n| = 1 and a geometric relation (thesis Eqs. 5.18, 5.20)."""
+
+    facades: tuple[str, ...] = ()
+    relation: Literal["vertical", "parallel", "orthogonal"] = "vertical"
+    reference_facade: str | None = None
+    method: Literal["projection", "perfect_measurement"] = "projection"
+
+
+class IEKFConfig(_Frozen):
+    max_iterations: int = Field(10, ge=1)
+    tolerance: float = Field(1e-4, gt=0)
+    innovation_gate_k: float | None = Field(None, gt=0)
+
+
+class GraphConfig(_Frozen):
+    """GTSAM settings (ECOSYSTEM.md: iSAM2 defaults under-iterate cm-level point-to-plane problems)."""
+
+    relinearize_threshold: float = Field(0.01, gt=0)
+    relinearize_skip: int = Field(1, ge=1)
+    factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
+    max_extra_updates: int = Field(5, ge=0)
+    tolerance: float = Field(1e-4, gt=0)
+    robust_kernel: Literal["none", "huber", "cauchy"] = "none"
+    robust_k: float = Field(1.345, gt=0)
+    robust_pose_prior: bool = False
+    smoother_max_rounds: int = Field(3, ge=1)
+    smoother_assignment_change: float = Field(0.01, gt=0)
+    fixed_lag_s: float = Field(1.0, gt=0)
+
+
+class EstimationConfig(_Frozen):
+    """Everything the estimators need besides the data."""
+
+    estimators: tuple[str, ...] = ("lkf", "iekf", "isam2", "smoother", "fixed-lag")
+    use_pose_information: bool = True
+    initial: InitialSigmas = InitialSigmas()
+    process: ProcessNoise = ProcessNoise()
+    measurement: MeasurementNoise = MeasurementNoise()
+    assignment: AssignmentConfig = AssignmentConfig()
+    constraints: ConstraintConfig = ConstraintConfig()
+    iekf: IEKFConfig = IEKFConfig()
+    graph: GraphConfig = GraphConfig()
+
+    @field_validator("estimators")
+    @classmethod
+    def _known_estimators(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        if not v:
+            raise ValueError("at least one estimator is needed")
+        return v
+
+
+def deg(x: float) -> float:
+    """Degrees -> radians (config values are in degrees, the core works in radians)."""
+    return x * math.pi / 180.0
+
+
+def format_validation_error(err: ValidationError) -> str:
+    """One line naming the dotted key path(s) and the problem."""
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"])
+        msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"]
+        parts.append(f"{loc}: {msg}")
+    return "; ".join(parts)
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError("file not found", p) from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"not valid TOML ({e})", p) from None
+
+
+def parse_model(cls: type[BaseModel], data: dict[str, Any], source: str | Path) -> Any:
+    """Validate `data` as `cls`; a failure is a ConfigError naming the key and the file."""
+    try:
+        return cls.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e), source) from None
+
+
+def load_estimation_config(path: str | Path) -> EstimationConfig:
+    """An [estimation] table (or a whole file of estimation settings) -> EstimationConfig."""
+    data = read_toml(path)
+    return parse_model(EstimationConfig, data.get("estimation", data), path)
