@@ -1,0 +1,244 @@
+"""Per-epoch graph construction shared by the iSAM2 filter, the batch smoother and the fixed-lag smoother.
+
+The builder turns (epoch, assignment) into new factors and new variable values; it never holds the accumulated
+graph (iSAM2 must only ever get the new factors). Settings come from EstimationConfig:
+process noise per epoch (dt = ctx.dt_s), initial sigmas, measurement sigmas, robust kernel, constraint facades.
+
+Grouping of point residuals: with no robust kernel all model points of an epoch form one factor and all DTM
+points another (identical maths, least Python overhead); with a robust kernel one factor per (epoch, facade), so
+the kernel acts per facade (LoD-2 generalisation offsets are per facade), and one per (epoch, DTM).
+"""
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from georef_fg.conventions import FloatArray, Plane, Pose, from_gtsam_pose, to_gtsam_pose
+from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult
+from georef_fg.estimators.graph import factors as fac
+from georef_fg.estimators.graph.keys import PlaneKeys, V, X, key_name
+from georef_fg.estimators.graph.tangent import joint_tangent_cov_to_euler, tangent_cov_to_euler
+
+log = logging.getLogger(__name__)
+
+#: weak gauge prior of a new constraint plane around its first-epoch fit: normal (rad), distance (m) [choice]
+PLANE_PRIOR_SIGMA_NORMAL_RAD = 0.1
+PLANE_PRIOR_SIGMA_D_M = 1.0
+
+
+def fit_plane(points_w: FloatArray, model_normal: FloatArray) -> Plane:
+    """Plane through world points (first epoch of a constraint facade), normal oriented like the model's.
+
+    Profile scanners give nearly collinear points in one epoch: then the normal is the model normal made
+    orthogonal to the points' main direction (the fit cannot fix the rotation about that line).
+    """
+    P = np.asarray(points_w, dtype=float)
+    m = np.asarray(model_normal, dtype=float)
+    c = P.mean(axis=0)
+    if len(P) >= 3:
+        _, s, Vt = np.linalg.svd(P - c, full_matrices=False)
+        if s[1] > 0.2 * s[0]:
+            n = Vt[2]
+        else:
+            u = Vt[0]
+            n = m - (m @ u) * u
+    else:
+        n = m
+    n = n / np.linalg.norm(n)
+    if n @ m < 0:
+        n = -n
+    return Plane(n, float(n @ c))
+
+
+@dataclass
+class EpochRecord:
+    """What the estimators keep per epoch (besides the graph): for outputs and re-assignment."""
+
+    time_s: float
+    n_points: int
+    n_planes: int
+    plane_ids: frozenset[str]
+    n_rejected: int
+
+
+class GraphBuilder:
+    """Factories for the factors of one run; holds the constraint-plane key map (facade id -> P(c))."""
+
+    def __init__(self, ctx: EstimationContext) -> None:
+        cfg = ctx.config
+        self.ctx = ctx
+        self.dt = float(ctx.dt_s)
+        self.Q = fac.process_noise_covariance(cfg.process, self.dt)
+        self.P0 = fac.initial_covariance(cfg.initial)
+        self.kernel = cfg.graph.robust_kernel
+        self.k = cfg.graph.robust_k
+        self.use_pose = cfg.use_pose_information
+        self.robust_pose = cfg.graph.robust_pose_prior
+        self.constraint_ids = frozenset(cfg.constraints.facades)
+        self.relation = cfg.constraints.relation
+        self.reference_normal = None
+        if self.relation != "vertical" and self.constraint_ids:
+            ref = cfg.constraints.reference_facade
+            if ref is None or ctx.model is None:
+                raise ValueError(f"constraint relation {self.relation!r} needs constraints.reference_facade and the model")
+            self.reference_normal = np.asarray(ctx.model.facade(ref).plane.n, dtype=float)
+        self.planes = PlaneKeys()
+        self.sigma_model = cfg.measurement.sigma_ls_model_m
+
+    # -- initial state ------------------------------------------------------------------------------------------
+    def initial_values(self) -> tuple[gtsam.Pose3, FloatArray]:
+        ini = self.ctx.initial
+        v = np.concatenate([np.asarray(ini.velocity_mps, float), np.asarray(ini.angular_velocity_radps, float)])
+        return to_gtsam_pose(ini.pose.t, ini.pose.theta), v
+
+    def prior_factors(self) -> gtsam.NonlinearFactorGraph:
+        """Priors on X(0) (Euler-form, Sigma_xx,0 pose block) and V(0)."""
+        ini = self.ctx.initial
+        s = np.sqrt(np.diagonal(self.P0))
+        g = gtsam.NonlinearFactorGraph()
+        g.add(fac.euler_pose_prior_factor(X(0), ini.pose.t, ini.pose.theta, s[0:6]))
+        g.add(fac.velocity_prior_factor(V(0), np.concatenate([ini.velocity_mps, ini.angular_velocity_radps]), s[6:12]))
+        return g
+
+    # -- motion -------------------------------------------------------------------------------------------------
+    def motion_factor(self, k: int) -> gtsam.CustomFactor:
+        return fac.constant_velocity_factor(X(k - 1), V(k - 1), X(k), V(k), self.dt, self.Q)
+
+    def predict(self, pose: gtsam.Pose3, vel: FloatArray, cov12_tangent: FloatArray | None
+                ) -> tuple[gtsam.Pose3, FloatArray, FloatArray]:
+        """x^- = F x, P^- = F P F^T + Q with P the joint (X, V) marginal mapped to [t, theta, v_t, v_theta];
+        returns (pose^-, velocity^-, P^- (12,12) Euler)."""
+        pose_p, vel_p = fac.predict_state(pose, vel, self.dt)
+        if cov12_tangent is None:
+            return pose_p, vel_p, self.P0.copy()
+        P = joint_tangent_cov_to_euler(cov12_tangent, pose.rotation().matrix())
+        F = fac.transition_matrix(self.dt)
+        Pp = F @ P @ F.T + self.Q
+        return pose_p, vel_p, 0.5 * (Pp + Pp.T)
+
+    # -- measurements -------------------------------------------------------------------------------------------
+    def is_constraint(self, plane_id: str, kind: str) -> bool:
+        return kind == "constraint" or plane_id in self.constraint_ids
+
+    def epoch_factors(self, k: int, epoch: Epoch, asg: Assignment, pose_guess: gtsam.Pose3
+                      ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """Factors of epoch k on X(k) (points, pose information) and on (X(k), P(c)) / P(c) for constraint
+        facades; returns (factors, values of planes seen for the first time, initialised from pose_guess)."""
+        g = gtsam.NonlinearFactorGraph()
+        new = gtsam.Values()
+        xk = X(k)
+        if asg.n_points:
+            groups = fac.group_rows(np.asarray(asg.plane_index), asg.n_planes)
+            model_rows, dtm_rows = [], []
+            for j, (pid, kind) in enumerate(zip(asg.plane_ids, asg.plane_kind)):
+                rows = groups[j]
+                if rows.size == 0:
+                    continue
+                if self.is_constraint(pid, kind):
+                    self._constraint(g, new, xk, pid, asg, rows, pose_guess)
+                elif kind == "dtm":
+                    dtm_rows.append(rows)
+                elif self.kernel != "none":
+                    g.add(fac.point_plane_factor(xk, asg.points_b[rows], asg.normals[rows], asg.offsets[rows],
+                                                 asg.sigma_m[rows], self.kernel, self.k))
+                else:
+                    model_rows.append(rows)
+            for rows_list in (model_rows, dtm_rows):
+                if rows_list:
+                    rows = np.concatenate(rows_list)
+                    g.add(fac.point_plane_factor(xk, asg.points_b[rows], asg.normals[rows], asg.offsets[rows],
+                                                 asg.sigma_m[rows], self.kernel, self.k))
+        po = epoch.pose_obs
+        if po is not None and self.use_pose:
+            s = np.array([po.sigma_position_m] * 3 + [po.sigma_orientation_rad] * 3)
+            kernel = (self.kernel if self.kernel != "none" else "huber") if self.robust_pose else "none"
+            g.add(fac.euler_pose_prior_factor(xk, po.t, po.theta, s, kernel, self.k))
+        return g, new
+
+    def _constraint(self, g, new, xk, pid, asg, rows, pose_guess) -> None:
+        first = pid not in self.planes
+        kp = self.planes.key(pid)
+        pb = asg.points_b[rows]
+        g.add(fac.coplanarity_factor(xk, kp, pb, asg.sigma_m[rows], self.kernel, self.k))
+        if first:
+            R, t = pose_guess.rotation().matrix(), pose_guess.translation()
+            plane = fit_plane(pb @ R.T + t, asg.normals[rows[0]])
+            new.insert(kp, fac.plane_value(plane))
+            g.add(fac.plane_prior_factor(kp, plane, PLANE_PRIOR_SIGMA_NORMAL_RAD, PLANE_PRIOR_SIGMA_D_M))
+            g.add(fac.plane_relation_factor(kp, self.relation, self.reference_normal))
+
+
+# -- outputs ------------------------------------------------------------------------------------------------------
+
+def pose_and_cov(pose: gtsam.Pose3, cov_tangent: FloatArray | None) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Pose3 + tangent marginal -> (t (3,), theta (3,), 6x6 covariance [t, theta]); NaN covariance if None."""
+    t, th = from_gtsam_pose(pose)
+    if cov_tangent is None:
+        return t, th, np.full((6, 6), np.nan)
+    return t, th, tangent_cov_to_euler(np.asarray(cov_tangent), pose.rotation().matrix())
+
+
+def make_result(name: str, records: list[EpochRecord], t: list, th: list, cov: list, iterations: list,
+                runtime_s: float, complete: bool, diagnostics: dict) -> EstimationResult:
+    K = len(t)
+    recs = records[:K]
+    return EstimationResult(
+        name=name,
+        times_s=np.array([r.time_s for r in recs], dtype=float),
+        positions=np.array(t, dtype=float).reshape(K, 3),
+        euler_rad=np.array(th, dtype=float).reshape(K, 3),
+        covariances=np.array(cov, dtype=float).reshape(K, 6, 6),
+        n_points=np.array([r.n_points for r in recs], dtype=int),
+        n_planes=np.array([r.n_planes for r in recs], dtype=int),
+        iterations=np.array(iterations[:K], dtype=int),
+        runtime_s=float(runtime_s),
+        complete=complete,
+        diagnostics=diagnostics,
+        assigned_plane_ids=tuple(r.plane_ids for r in recs),
+    )
+
+
+_KEY_RE = re.compile(r"variable (\d+)")
+
+
+def describe_gtsam_error(exc: BaseException) -> str | None:
+    """The variable named in a GTSAM exception message ('near variable 8646911284551352320'), as 'x12'."""
+    m = _KEY_RE.search(str(exc))
+    if m is None:
+        return None
+    try:
+        return key_name(int(m.group(1)))
+    except Exception:  # noqa: BLE001 - a malformed key in a message must not hide the original error
+        return m.group(1)
+
+
+def isam2_params(graph_cfg) -> gtsam.ISAM2Params:
+    """ISAM2Params from GraphConfig (relinearize threshold/skip, factorisation)."""
+    p = gtsam.ISAM2Params()
+    p.setRelinearizeThreshold(float(graph_cfg.relinearize_threshold))
+    p.relinearizeSkip = int(graph_cfg.relinearize_skip)
+    p.setFactorization(graph_cfg.factorization)
+    return p
+
+
+def state_change(a: gtsam.Pose3, b: gtsam.Pose3) -> float:
+    """max |change| of [t (m), theta (rad)] between two poses."""
+    ta, tha = from_gtsam_pose(a)
+    tb, thb = from_gtsam_pose(b)
+    dth = (thb - tha + np.pi) % (2 * np.pi) - np.pi
+    return float(max(np.max(np.abs(tb - ta)), np.max(np.abs(dth))))
+
+
+def record_of(epoch: Epoch, asg: Assignment) -> EpochRecord:
+    return EpochRecord(float(epoch.time_s), asg.n_points, asg.n_planes, frozenset(asg.plane_ids), int(asg.n_rejected))
+
+
+def pose_of(p: gtsam.Pose3) -> Pose:
+    t, th = from_gtsam_pose(p)
+    return Pose(t, th)
+
+

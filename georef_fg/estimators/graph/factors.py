@@ -1,0 +1,352 @@
+"""Factors of the georeferencing graph, vectorised in numpy, each with an analytic Jacobian.
+
+Variables (georef_fg.estimators.graph.keys): X(k) gtsam.Pose3 body -> world; V(k) 6-vector
+``[v_t world m/s, theta rates rad/s]``; P(c) gtsam.OrientedPlane3.
+
+Jacobians are w.r.t. the GTSAM tangents: Pose3 ``xi = [omega_body, v_body]`` (retract = T * Exp(xi)), so
+``d(R p + t) = R(-[p]x omega + v)``; OrientedPlane3 ``[delta (2) in Unit3.basis(), delta_d]`` with
+``n(delta) ~= n + B delta``; Vector6 additive.
+
+Plane variable: gtsam.OrientedPlane3 stores (Unit3 n, distance g) and we use ``n . x + g = 0``, i.e. g = -d of the
+project's Hesse form ``n . x - d = 0`` (conversion only in :func:`plane_value` / :func:`plane_from_value`). The
+unit norm is then exact by construction (the thesis's g1 constraint needs no factor).
+
+Velocity: Euler-rate velocity, the thesis's constant-velocity model (Eq. 5.10a) verbatim:
+``t_k = t_{k-1} + dt v_t``, ``theta_k = theta_{k-1} + dt v_theta``, ``V_k = V_{k-1}``, each row with Sigma_ww.
+With Euler-angle pose priors this makes the graph's linearisation equal the IEKF's state-space model.
+
+Every data array is bound with functools.partial (closures in loops capture the last value).
+"""
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import Sequence
+
+import gtsam
+import numpy as np
+
+from georef_fg.config import InitialSigmas, ProcessNoise, deg
+from georef_fg.conventions import FloatArray, Plane, Pose
+from georef_fg.estimators.graph.tangent import (euler_cov_to_tangent, euler_from_matrix,
+                                                 inverse_rate_matrix)
+
+_TWO_PI = 2.0 * math.pi
+
+#: sigma of the perfect-measurement rows of the plane relations (verticality etc.), unitless (normal components).
+RELATION_SIGMA = 1e-6
+
+
+def _wrap(a: FloatArray) -> FloatArray:
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# noise models
+
+def diagonal_noise(sigmas: FloatArray) -> gtsam.noiseModel.Base:
+    """Diagonal noise model; isotropic when all sigmas are equal (cheaper)."""
+    s = np.asarray(sigmas, dtype=float)
+    if s.size and np.all(s == s[0]):
+        return gtsam.noiseModel.Isotropic.Sigma(int(s.size), float(s[0]))
+    return gtsam.noiseModel.Diagonal.Sigmas(s)
+
+
+def robust_noise(base: gtsam.noiseModel.Base, kernel: str, k: float, dim: int) -> gtsam.noiseModel.Base:
+    """Wrap `base` in a Huber/Cauchy kernel acting on the whole group of `dim` residuals.
+
+    GTSAM weights a factor by the norm of its whitened error vector; a group of `dim` inlier residuals has a norm
+    of about sqrt(dim), so the threshold is k * sqrt(dim): the kernel acts when the RMS whitened residual of the
+    group exceeds k (an offset facade), not merely because the group is large.
+    """
+    if kernel == "none":
+        return base
+    kg = float(k) * math.sqrt(max(dim, 1))
+    if kernel == "huber":
+        m = gtsam.noiseModel.mEstimator.Huber.Create(kg)
+    elif kernel == "cauchy":
+        m = gtsam.noiseModel.mEstimator.Cauchy.Create(kg)
+    else:
+        raise ValueError(f"unknown robust kernel {kernel!r}")
+    return gtsam.noiseModel.Robust.Create(m, base)
+
+
+def irls_weights(u: FloatArray, kernel: str, k: float) -> FloatArray:
+    """Per-residual weights w(u) of whitened residuals u (Huber: min(1, k/|u|); Cauchy: 1/(1+(u/k)^2))."""
+    a = np.abs(u)
+    if kernel == "huber":
+        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+    if kernel == "cauchy":
+        return 1.0 / (1.0 + (a / k) ** 2)
+    return np.ones_like(a)
+
+
+def process_noise_covariance(process: ProcessNoise, dt_s: float) -> FloatArray:
+    """Sigma_ww (12,12) per epoch in [t, theta, v_t, v_theta] (m, rad, m/s, rad/s).
+
+    "diagonal" (thesis): the Table 5.2 sigmas per epoch on the diagonal. "white_acceleration": a continuous white
+    acceleration whose per-epoch velocity sigma is the table's velocity sigma (q = sigma_v^2 / dt), i.e. blocks
+    q [[dt^3/3, dt^2/2], [dt^2/2, dt]] per axis, plus the table's position/orientation sigmas on the diagonal.
+    """
+    s_t, s_th = process.position_m, deg(process.orientation_deg)
+    s_v, s_w = process.velocity_mps, deg(process.angular_velocity_degps)
+    Q = np.diag(np.array([s_t] * 3 + [s_th] * 3 + [s_v] * 3 + [s_w] * 3) ** 2)
+    if process.form == "white_acceleration":
+        dt = float(dt_s)
+        for i, s in ((0, s_v), (3, s_w)):
+            q = s * s / dt
+            for a in range(3):
+                p, v = i + a, 6 + i + a
+                Q[p, p] += q * dt ** 3 / 3.0
+                Q[p, v] += q * dt ** 2 / 2.0
+                Q[v, p] += q * dt ** 2 / 2.0
+    return Q
+
+
+def initial_covariance(initial: InitialSigmas) -> FloatArray:
+    """Sigma_xx,0 (12,12) diagonal in [t, theta, v_t, v_theta]."""
+    return np.diag(np.array([initial.position_m] * 3 + [deg(initial.orientation_deg)] * 3
+                            + [initial.velocity_mps] * 3 + [deg(initial.angular_velocity_degps)] * 3) ** 2)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# values
+
+def pose_value(pose: Pose) -> gtsam.Pose3:
+    from georef_fg.conventions import to_gtsam_pose
+
+    return to_gtsam_pose(pose.t, pose.theta)
+
+
+def plane_value(plane: Plane) -> gtsam.OrientedPlane3:
+    """Project plane (n . x - d = 0) -> OrientedPlane3 (n, -d)."""
+    return gtsam.OrientedPlane3(gtsam.Unit3(np.asarray(plane.n, dtype=float)), -float(plane.d))
+
+
+def plane_from_value(p: gtsam.OrientedPlane3) -> Plane:
+    return Plane(np.asarray(p.normal().point3(), dtype=float), -float(p.distance()))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# error functions (module level, data bound by functools.partial)
+
+def _pose_rows(a: FloatArray, pb: FloatArray) -> FloatArray:
+    """d(n . (R p + t))/d[omega, v] rows for a = R^T n (N,3), p (N,3) -> (N,6)."""
+    return np.hstack([np.cross(pb, a), a])
+
+
+def _point_plane_error(pb: FloatArray, n: FloatArray, d: FloatArray, key: int, robust: tuple[str, float, FloatArray] | None,
+                       this: gtsam.CustomFactor, values: gtsam.Values, H) -> FloatArray:
+    T = values.atPose3(key)
+    R = T.rotation().matrix()
+    t = T.translation()
+    a = n @ R                                   # rows R^T n_i
+    e = np.einsum("ij,ij->i", pb, a) + n @ t - d
+    J = _pose_rows(a, pb) if H is not None else None
+    if robust is not None:                      # per-residual IRLS: weights from the current residuals
+        kernel, k, sigma = robust
+        sw = np.sqrt(irls_weights(e / sigma, kernel, k))
+        e = e * sw
+        if J is not None:
+            J = J * sw[:, None]
+    if H is not None:
+        H[0] = J
+    return e
+
+
+def _coplanarity_error(pb: FloatArray, kx: int, kp: int, this, values: gtsam.Values, H) -> FloatArray:
+    T = values.atPose3(kx)
+    pl = values.atOrientedPlane3(kp)
+    u = pl.normal()
+    n = u.point3()
+    R = T.rotation().matrix()
+    t = T.translation()
+    pw = pb @ R.T + t
+    e = pw @ n + pl.distance()
+    if H is not None:
+        H[0] = _pose_rows(np.broadcast_to(R.T @ n, pb.shape), pb)
+        H[1] = np.hstack([pw @ u.basis(), np.ones((pb.shape[0], 1))])
+    return e
+
+
+def _plane_relation_error(U: FloatArray, kp: int, this, values: gtsam.Values, H) -> FloatArray:
+    u = values.atOrientedPlane3(kp).normal()
+    e = U @ u.point3()
+    if H is not None:
+        H[0] = np.hstack([U @ u.basis(), np.zeros((U.shape[0], 1))])
+    return e
+
+
+def _euler_pose_prior_error(t_obs: FloatArray, theta_obs: FloatArray, key: int, this, values: gtsam.Values,
+                            H) -> FloatArray:
+    T = values.atPose3(key)
+    R = T.rotation().matrix()
+    th = euler_from_matrix(R)
+    e = np.empty(6)
+    e[0:3] = T.translation() - t_obs
+    e[3:6] = _wrap(np.asarray(th) - theta_obs)
+    if H is not None:
+        J = np.zeros((6, 6))
+        J[0:3, 3:6] = R
+        J[3:6, 0:3] = inverse_rate_matrix(th) @ R
+        H[0] = J
+    return e
+
+
+def _constant_velocity_error(dt: float, kx0: int, kv0: int, kx1: int, kv1: int, this, values: gtsam.Values,
+                             H) -> FloatArray:
+    T0, T1 = values.atPose3(kx0), values.atPose3(kx1)
+    v0, v1 = values.atVector(kv0), values.atVector(kv1)
+    R0, R1 = T0.rotation().matrix(), T1.rotation().matrix()
+    th0, th1 = euler_from_matrix(R0), euler_from_matrix(R1)
+    e = np.empty(12)
+    e[0:3] = T1.translation() - T0.translation() - dt * v0[0:3]
+    e[3:6] = _wrap(np.asarray(th1) - np.asarray(th0) - dt * v0[3:6])
+    e[6:12] = v1 - v0
+    if H is not None:
+        Hx0 = np.zeros((12, 6))
+        Hx0[0:3, 3:6] = -R0
+        Hx0[3:6, 0:3] = -(inverse_rate_matrix(th0) @ R0)
+        Hv0 = np.zeros((12, 6))
+        Hv0[0:6, 0:6] = -dt * np.eye(6)
+        Hv0[6:12, 0:6] = -np.eye(6)
+        Hx1 = np.zeros((12, 6))
+        Hx1[0:3, 3:6] = R1
+        Hx1[3:6, 0:3] = inverse_rate_matrix(th1) @ R1
+        Hv1 = np.zeros((12, 6))
+        Hv1[6:12, 0:6] = np.eye(6)
+        H[0], H[1], H[2], H[3] = Hx0, Hv0, Hx1, Hv1
+    return e
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# factor constructors
+
+def point_plane_factor(key: int, points_b: FloatArray, normals: FloatArray, offsets: FloatArray,
+                       sigma_m: FloatArray, kernel: str = "none", k: float = 1.345,
+                       per_residual: bool = False) -> gtsam.CustomFactor:
+    """Points on known planes: e_i = n_i . (R p_b,i + t) - d_i, sigma_i, one factor on X(k) for the group.
+
+    points_b (N,3) body m; normals (N,3) world unit; offsets (N,) m; sigma_m (N,) m. `kernel` "huber"/"cauchy":
+    on the whole group (threshold k sqrt(N), see :func:`robust_noise`) or, with per_residual=True, as IRLS
+    weights per residual.
+    """
+    pb = np.ascontiguousarray(points_b, dtype=float)
+    n = np.ascontiguousarray(normals, dtype=float)
+    d = np.ascontiguousarray(offsets, dtype=float)
+    sig = np.asarray(sigma_m, dtype=float)
+    noise = diagonal_noise(sig)
+    robust = None
+    if kernel != "none":
+        if per_residual:
+            robust = (kernel, float(k), sig)
+        else:
+            noise = robust_noise(noise, kernel, k, pb.shape[0])
+    return gtsam.CustomFactor(noise, [key], partial(_point_plane_error, pb, n, d, key, robust))
+
+
+def coplanarity_factor(pose_key: int, plane_key: int, points_b: FloatArray, sigma_m: FloatArray,
+                       kernel: str = "none", k: float = 1.345) -> gtsam.CustomFactor:
+    """Points of a constraint facade on its plane variable: e_i = n . (R p_b,i + t) + g, on (X(k), P(c))."""
+    pb = np.ascontiguousarray(points_b, dtype=float)
+    noise = robust_noise(diagonal_noise(sigma_m), kernel, k, pb.shape[0])
+    return gtsam.CustomFactor(noise, [pose_key, plane_key], partial(_coplanarity_error, pb, pose_key, plane_key))
+
+
+def plane_relation_factor(plane_key: int, relation: str, reference_normal: FloatArray | None = None,
+                          sigma: float = RELATION_SIGMA) -> gtsam.CustomFactor:
+    """Geometric relation of a plane variable (thesis g2), as near-perfect measurement rows.
+
+    "vertical": n_z = 0; "orthogonal": n . n_ref = 0; "parallel": n x n_ref = 0 (two rows, the components of n
+    orthogonal to n_ref).
+    """
+    if relation == "vertical":
+        U = np.array([[0.0, 0.0, 1.0]])
+    else:
+        if reference_normal is None:
+            raise ValueError(f"relation {relation!r} needs a reference normal")
+        r = np.asarray(reference_normal, dtype=float)
+        r = r / np.linalg.norm(r)
+        if relation == "orthogonal":
+            U = r[None, :]
+        elif relation == "parallel":
+            _, _, Vt = np.linalg.svd(r[None, :])
+            U = Vt[1:3]
+        else:
+            raise ValueError(f"unknown plane relation {relation!r}")
+    noise = gtsam.noiseModel.Isotropic.Sigma(U.shape[0], float(sigma))
+    return gtsam.CustomFactor(noise, [plane_key], partial(_plane_relation_error, np.ascontiguousarray(U), plane_key))
+
+
+def plane_prior_factor(plane_key: int, plane: Plane, sigma_normal_rad: float, sigma_d_m: float):
+    """Weak prior (gauge) on a plane variable: tangent sigmas [normal (2) rad, distance m]."""
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_normal_rad, sigma_normal_rad, sigma_d_m]))
+    return gtsam.PriorFactorOrientedPlane3(plane_key, plane_value(plane), noise)
+
+
+def euler_pose_prior_factor(key: int, t: FloatArray, theta: FloatArray, sigmas: FloatArray,
+                            kernel: str = "none", k: float = 1.345) -> gtsam.CustomFactor:
+    """Pose information as in the thesis (Eq. 5.16): e = [t - t_obs, wrap(theta(R) - theta_obs)], sigmas (6,)
+    in [m x3, rad x3] (or a full 6x6 covariance). Its linearisation equals PriorFactorPose3 with the covariance
+    mapped to the tangent (:func:`tangent_pose_prior_factor`). `kernel`: optional Huber/Cauchy on the 6 rows."""
+    s = np.asarray(sigmas, dtype=float)
+    noise = gtsam.noiseModel.Gaussian.Covariance(s) if s.ndim == 2 else diagonal_noise(s)
+    noise = robust_noise(noise, kernel, k, 6)
+    return gtsam.CustomFactor(noise, [key], partial(_euler_pose_prior_error, np.asarray(t, dtype=float).copy(),
+                                                    np.asarray(theta, dtype=float).copy(), key))
+
+
+def tangent_pose_prior_factor(key: int, t: FloatArray, theta: FloatArray, cov_euler: FloatArray):
+    """gtsam.PriorFactorPose3 with the [t, theta] covariance mapped to the Pose3 tangent at the observation."""
+    from georef_fg.conventions import to_gtsam_pose
+
+    cov = euler_cov_to_tangent(np.asarray(cov_euler, dtype=float), np.asarray(theta, dtype=float))
+    return gtsam.PriorFactorPose3(key, to_gtsam_pose(t, theta), gtsam.noiseModel.Gaussian.Covariance(cov))
+
+
+def constant_velocity_factor(kx0: int, kv0: int, kx1: int, kv1: int, dt_s: float,
+                             cov_ww: FloatArray) -> gtsam.CustomFactor:
+    """x_k - F x_{k-1} ~ N(0, Sigma_ww) in [t, theta, v_t, v_theta] (thesis Eq. 5.10a), on (X, V, X', V')."""
+    C = np.asarray(cov_ww, dtype=float)
+    if np.count_nonzero(C - np.diag(np.diagonal(C))) == 0:
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diagonal(C)))
+    else:
+        noise = gtsam.noiseModel.Gaussian.Covariance(C)
+    return gtsam.CustomFactor(noise, [kx0, kv0, kx1, kv1],
+                              partial(_constant_velocity_error, float(dt_s), kx0, kv0, kx1, kv1))
+
+
+def velocity_prior_factor(key: int, velocity: FloatArray, sigmas: FloatArray):
+    """Prior on V(k) = [v_t, v_theta] with sigmas (6,) [m/s x3, rad/s x3]."""
+    return gtsam.PriorFactorVector(key, np.asarray(velocity, dtype=float),
+                                   gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float)))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# constant-velocity prediction (values and covariance), the same F as the factor
+
+def predict_state(pose: gtsam.Pose3, velocity: FloatArray, dt_s: float) -> tuple[gtsam.Pose3, FloatArray]:
+    """x_k^- = F x_{k-1}: t + dt v_t, theta + dt v_theta (Euler), velocity unchanged."""
+    from georef_fg.conventions import to_gtsam_pose
+
+    v = np.asarray(velocity, dtype=float)
+    th = np.asarray(euler_from_matrix(pose.rotation().matrix()))
+    return to_gtsam_pose(pose.translation() + dt_s * v[0:3], th + dt_s * v[3:6]), v.copy()
+
+
+def transition_matrix(dt_s: float) -> FloatArray:
+    """F (12,12) of the constant-velocity model in [t, theta, v_t, v_theta]."""
+    F = np.eye(12)
+    F[0:6, 6:12] = dt_s * np.eye(6)
+    return F
+
+
+def group_rows(plane_index: np.ndarray, n_groups: int) -> list[np.ndarray]:
+    """Row indices of each group (stable), from a group index per row."""
+    order = np.argsort(plane_index, kind="stable")
+    bounds = np.searchsorted(plane_index[order], np.arange(n_groups + 1))
+    return [order[bounds[g]:bounds[g + 1]] for g in range(n_groups)]
+
+
+def as_keys(keys: Sequence[int]) -> list[int]:
+    return [int(k) for k in keys]

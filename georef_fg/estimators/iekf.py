@@ -1,0 +1,582 @@
+"""IEKF: the thesis's iterated extended Kalman filter with implicit point-to-plane equations (METHOD.md section 4).
+
+Per epoch: constant-velocity prediction (georef_fg.estimators.state); assignment of the epoch's body-frame points
+with the predicted pose and its 6x6 covariance (ctx.assigner); then the iterated implicit update
+    h_i(x, l_i) = n_i^T (t + R(theta) p_b,i) - d_i = 0,   p_b,i = R_bs l_i + t_bs (already in the body frame),
+    A_i = [n_i^T, n_i^T dR/domega p_b,i, n_i^T dR/dphi p_b,i, n_i^T dR/dkappa p_b,i] (+ plane columns),
+    S = B Sigma_ll B^T = sigma_i^2 (isotropic point noise, |n| = 1),
+    w_m = h(x_m, l) + A_m (x^- - x_m)          (h is affine in l, so h(x_m, l_m) + B (l - l_m) = h(x_m, l)),
+    x_{m+1} = x^- - P+ A^T S^-1 w_m,  P+ = (P^-^-1 + A^T S^-1 A)^-1   (information form, Woodbury),
+with the pose information stacked as explicit rows z = [t, theta] + e (wrapped angle residual). The information
+form is evaluated as P+ = L (I + L^T J L)^-1 L^T with P^- = L L^T and J = A^T S^-1 A, which never inverts P^-
+(P^- is nearly singular once constraint planes are projected) and costs O(n u^2) for n points, u states.
+
+Constraint facades (Assignment.plane_kind == "constraint"): a plane state [n_c, d_c] is appended when first seen,
+initialised by a least-squares plane through that epoch's points in the world frame (predicted pose); its
+covariance is the fit's plus the propagated pose uncertainty, with the cross-covariance to the pose. The points
+of that first epoch initialise the plane and are not used again in the update (no double counting). Afterwards
+h_i = n_c^T (t + R p_b,i) - d_c with Jacobians on pose and plane. Constraints g_1 = n_c^T n_c - 1 = 0 and g_2
+(vertical n_c,z = 0, or parallel / orthogonal to a reference model facade) are enforced by estimate projection
+x~ = x+ - P+ D^T (D P+ D^T)^-1 g (iterated for the nonlinear g, covariance projected) or, option
+"perfect_measurement", as zero-noise rows linearised at each IEKF iterate.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Sequence
+
+import numpy as np
+
+from georef_fg.config import EstimationConfig
+from georef_fg.conventions import FloatArray, Pose, euler_rate_jacobians, euler_to_matrix, wrap_angle
+from georef_fg.errors import ConfigError, EstimationError
+from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult, ProgressCallback
+from georef_fg.estimators.state import (KINEMATIC_DIM, PLANE_DIM, StateLayout, SystemModel, effective_dt, grow,
+                                        initial_covariance, initial_state)
+
+log = logging.getLogger(__name__)
+
+#: a constraint plane is initialised only from >= this many points ...
+MIN_PLANE_INIT_POINTS = 4
+#: ... whose RMS spread along the second principal axis is at least this many point sigmas (not collinear)
+MIN_PLANE_INIT_SPREAD_SIGMA = 3.0
+#: iterations and tolerance of the nonlinear constraint projection
+_PROJ_MAX_ITER = 20
+_PROJ_TOL = 1e-13
+
+
+# ------------------------------------------------------------------------------------------ measurement rows
+
+def point_plane_rows(points_b: FloatArray, normals: FloatArray, offsets: FloatArray, t: FloatArray,
+                     theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Implicit point-on-plane rows for (N,3) body points on planes (normals (N,3) world, offsets (N,) m).
+
+    Returns h (N,) = n^T (t + R p_b) - d in m, A_pose (N, 6) = dh/d[t, theta], A_plane (N, 4) = dh/d[n, d]
+    = [t + R p_b, -1] (the plane columns, used for constraint-facade states).
+    """
+    R = euler_to_matrix(theta)
+    dR = euler_rate_jacobians(theta)
+    q = points_b @ R.T + t
+    h = np.einsum("ij,ij->i", normals, q) - offsets
+    A_pose = np.empty((points_b.shape[0], 6))
+    A_pose[:, :3] = normals
+    for j in range(3):
+        A_pose[:, 3 + j] = np.einsum("ij,ij->i", normals, points_b @ dR[j].T)
+    A_plane = np.empty((points_b.shape[0], 4))
+    A_plane[:, :3] = q
+    A_plane[:, 3] = -1.0
+    return h, A_pose, A_plane
+
+
+def rotation_jacobian9(theta: FloatArray) -> FloatArray:
+    """M9 (9, 4) = [vec R, vec dR/domega, vec dR/dphi, vec dR/dkappa] (row-major vec) of R(theta) =
+    Rz(kappa) Ry(phi) Rx(omega); scalar arithmetic, the same values as conventions.euler_to_matrix and
+    conventions.euler_rate_jacobians (tested), at a fraction of the per-call cost."""
+    o, p, k = float(theta[0]), float(theta[1]), float(theta[2])
+    co, so, cp, sp, ck, sk = math.cos(o), math.sin(o), math.cos(p), math.sin(p), math.cos(k), math.sin(k)
+    spso, spco = sp * so, sp * co
+    return np.array([
+        # R                          dR/domega                      dR/dphi          dR/dkappa
+        [ck * cp,                    0.0,                           -ck * sp,        -sk * cp],
+        [ck * spso - sk * co,        ck * spco + sk * so,           ck * cp * so,    -sk * spso - ck * co],
+        [ck * spco + sk * so,        -ck * spso + sk * co,          ck * cp * co,    -sk * spco + ck * so],
+        [sk * cp,                    0.0,                           -sk * sp,        ck * cp],
+        [sk * spso + ck * co,        sk * spco - ck * so,           sk * cp * so,    ck * spso - sk * co],
+        [sk * spco - ck * so,        -sk * spso - ck * co,          sk * cp * co,    ck * spco + sk * so],
+        [-sp,                        0.0,                           -cp,             0.0],
+        [cp * so,                    cp * co,                       -sp * so,        0.0],
+        [cp * co,                    -cp * so,                      -sp * co,        0.0],
+    ])
+
+
+def _split9(M9: FloatArray) -> tuple[FloatArray, tuple[FloatArray, FloatArray, FloatArray]]:
+    """R and (dR/domega, dR/dphi, dR/dkappa) as (3, 3) matrices from M9."""
+    return (M9[:, 0].reshape(3, 3), (M9[:, 1].reshape(3, 3), M9[:, 2].reshape(3, 3), M9[:, 3].reshape(3, 3)))
+
+
+class _FixedRows:
+    """Point rows on fixed (model / DTM) planes, pre-whitened by 1/sigma_i.
+
+    With n_i (x) p_b,i precomputed once per epoch, each iteration costs one (N, 9) @ (9, 4) product:
+    [n^T R p, n^T dR_j p] = (n (x) p) . vec([R, dR_j]); the whitened rows E = [A | h] / sigma (N, 7) then give
+    the information J = A^T S^-1 A and the gradient A^T S^-1 h in one product E^T E.
+    """
+
+    __slots__ = ("sw", "np9w", "offw", "E", "n")
+
+    def __init__(self, points_b: FloatArray, normals: FloatArray, offsets: FloatArray, sigma: FloatArray):
+        self.sw = 1.0 / sigma
+        nw = normals * self.sw[:, None]
+        self.np9w = (nw[:, :, None] * points_b[:, None, :]).reshape(-1, 9)
+        self.offw = offsets * self.sw
+        self.n = int(points_b.shape[0])
+        self.E = np.empty((self.n, 7))
+        self.E[:, :3] = nw
+
+    def whitened(self, t: FloatArray, M9: FloatArray) -> FloatArray:
+        """E (N, 7) = [A_pose | h] / sigma at (t, theta) (theta through M9)."""
+        G = self.np9w @ M9
+        E = self.E
+        E[:, 3:6] = G[:, 1:]
+        E[:, 6] = E[:, :3] @ t + G[:, 0] - self.offw
+        return E
+
+    def rows(self, t: FloatArray, M9: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Unwhitened h (N,) m and A_pose (N, 6)."""
+        E = self.whitened(t, M9) / self.sw[:, None]
+        return E[:, 6].copy(), E[:, :6].copy()
+
+    def subset(self, keep: np.ndarray) -> None:
+        self.sw, self.np9w, self.offw, self.E = self.sw[keep], self.np9w[keep], self.offw[keep], self.E[keep]
+        self.n = int(self.sw.shape[0])
+
+
+class _PlaneRows:
+    """Point rows on constraint-plane states: state plane index per point, Jacobian on pose and plane."""
+
+    __slots__ = ("points_b", "cidx", "sw", "n")
+
+    def __init__(self, points_b: FloatArray, cidx: np.ndarray, sigma: FloatArray):
+        self.points_b, self.cidx, self.sw = points_b, cidx, 1.0 / sigma
+        self.n = int(points_b.shape[0])
+
+    def rows(self, layout: StateLayout, x: FloatArray, R: FloatArray, dR: tuple) -> tuple[FloatArray, FloatArray]:
+        """h (m,), A (m, dim) dense (m is small: the points of the few constraint facades)."""
+        starts = KINEMATIC_DIM + PLANE_DIM * self.cidx
+        nd = x[starts[:, None] + np.arange(4)]
+        n, d = nd[:, :3], nd[:, 3]
+        q = self.points_b @ R.T + x[layout.pos]
+        h = np.einsum("ij,ij->i", n, q) - d
+        A = np.zeros((self.n, layout.dim))
+        A[:, layout.pos] = n
+        for j in range(3):
+            A[:, 3 + j] = np.einsum("ij,ij->i", n, self.points_b @ dR[j].T)
+        rows = np.arange(self.n)[:, None]
+        A[rows, starts[:, None] + np.arange(3)] = q
+        A[np.arange(self.n), starts + 3] = -1.0
+        return h, A
+
+    def whitened(self, layout: StateLayout, x: FloatArray, M9: FloatArray) -> FloatArray:
+        """E (m, dim + 1) = [A | h] / sigma."""
+        R, dR = _split9(M9)
+        h, A = self.rows(layout, x, R, dR)
+        return np.column_stack([A, h]) * self.sw[:, None]
+
+    def subset(self, keep: np.ndarray) -> None:
+        self.points_b, self.cidx, self.sw = self.points_b[keep], self.cidx[keep], self.sw[keep]
+        self.n = int(self.points_b.shape[0])
+
+
+# ------------------------------------------------------------------------------------------ constraints
+
+class Constraints:
+    """g(x) = 0 and D = dg/dx for all constraint planes: |n_c|^2 - 1 and the relation (vertical, parallel,
+    orthogonal to the reference normal m)."""
+
+    def __init__(self, relation: str, reference_normal: FloatArray | None = None) -> None:
+        self.relation = relation
+        m = None if reference_normal is None else np.asarray(reference_normal, dtype=float)
+        if relation in ("parallel", "orthogonal"):
+            if m is None:
+                raise ValueError(f"relation '{relation}' needs a reference facade normal")
+            m = m / np.linalg.norm(m)
+        self.m = m
+        if relation == "vertical":
+            self.rel_rows = np.array([[0.0, 0.0, 1.0]])
+        elif relation == "orthogonal":
+            self.rel_rows = m[None, :]
+        elif relation == "parallel":
+            # two unit vectors orthogonal to m: with |n| = 1 they force n = +-m
+            _, _, Vt = np.linalg.svd(m[None, :])
+            self.rel_rows = Vt[1:3]
+        else:
+            raise ValueError(f"unknown relation {relation!r}")
+
+    @property
+    def per_plane(self) -> int:
+        return 1 + self.rel_rows.shape[0]
+
+    def evaluate(self, layout: StateLayout, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """g (p,), D (p, dim) over all planes of the layout."""
+        k = self.per_plane
+        g = np.empty(k * layout.n_planes)
+        D = np.zeros((k * layout.n_planes, layout.dim))
+        for c in range(layout.n_planes):
+            sl = layout.normal(c)
+            n = x[sl]
+            g[k * c] = n @ n - 1.0
+            D[k * c, sl] = 2.0 * n
+            g[k * c + 1:k * c + k] = self.rel_rows @ n
+            D[k * c + 1:k * c + k, sl] = self.rel_rows
+        return g, D
+
+
+def _solve_spd(S: FloatArray, B: FloatArray) -> FloatArray:
+    """S^-1 B for a small symmetric S that may be (nearly) singular (least squares then)."""
+    try:
+        return np.linalg.solve(S, B)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(S, B, rcond=None)[0]
+
+
+def project_constraints(layout: StateLayout, x: FloatArray, P: FloatArray, cons: Constraints
+                        ) -> tuple[FloatArray, FloatArray]:
+    """Estimate projection x~ = x - P D^T (D P D^T)^-1 g, iterated for the nonlinear g (relinearised at the
+    current iterate: x_{j+1} = x - P D_j^T (D_j P D_j^T)^-1 (g(x_j) + D_j (x - x_j))), covariance projected
+    P~ = P - P D^T (D P D^T)^-1 D P with D at the result."""
+    xj = x
+    for _ in range(_PROJ_MAX_ITER):
+        g, D = cons.evaluate(layout, xj)
+        if np.max(np.abs(g)) < _PROJ_TOL:
+            break
+        PDt = P @ D.T
+        xj = x - PDt @ _solve_spd(D @ PDt, g + D @ (x - xj))
+    g, D = cons.evaluate(layout, xj)
+    PDt = P @ D.T
+    Pn = P - PDt @ _solve_spd(D @ PDt, PDt.T)
+    return xj, 0.5 * (Pn + Pn.T)
+
+
+def perfect_measurement(layout: StateLayout, x_lin: FloatArray, x: FloatArray, P: FloatArray, cons: Constraints
+                        ) -> tuple[FloatArray, FloatArray]:
+    """Zero-noise measurement rows 0 = g(x_lin) + D (x - x_lin) applied to (x, P), Joseph form with R = 0."""
+    g, D = cons.evaluate(layout, x_lin)
+    PDt = P @ D.T
+    K = _solve_spd(D @ PDt, PDt.T).T
+    xn = x - K @ (g + D @ (x - x_lin))
+    IKD = np.eye(layout.dim) - K @ D
+    Pn = IKD @ P @ IKD.T
+    return xn, 0.5 * (Pn + Pn.T)
+
+
+def init_plane(points_b: FloatArray, sigma: FloatArray, layout: StateLayout, x: FloatArray, P: FloatArray,
+               n_hint: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+    """Least-squares plane of body points placed in the world with the pose in x.
+
+    Returns (plane (4,) [n, d] with n . n_hint > 0, cross-covariance (4, dim) to x, covariance (4, 4)) or None
+    when the points do not span a plane (too few, or collinear within MIN_PLANE_INIT_SPREAD_SIGMA sigmas).
+    Covariance: fit part sigma^2 (G^T W G)^-1 in the tangent (u1, u2, d) of the normal, mapped to [n, d], plus
+    the pose part J_x P J_x^T with n = R n_b, d = d_b + n^T t.
+    """
+    m = points_b.shape[0]
+    if m < MIN_PLANE_INIT_POINTS:
+        return None
+    t, theta = x[layout.pos], x[layout.rot]
+    R = euler_to_matrix(theta)
+    pw = points_b @ R.T + t
+    c = pw.mean(axis=0)
+    _, s, Vt = np.linalg.svd(pw - c, full_matrices=False)
+    if s[1] / np.sqrt(m) < MIN_PLANE_INIT_SPREAD_SIGMA * float(np.median(sigma)):
+        return None
+    n = Vt[2]
+    if n @ n_hint < 0:
+        n = -n
+    d = float(n @ c)
+    u1, u2 = Vt[0], Vt[1]
+    G = np.column_stack([pw @ u1, pw @ u2, -np.ones(m)])
+    W = 1.0 / sigma**2
+    C = np.linalg.inv((G * W[:, None]).T @ G)
+    Jfit = np.zeros((4, 3))
+    Jfit[:3, 0], Jfit[:3, 1], Jfit[3, 2] = u1, u2, 1.0
+    n_b = R.T @ n
+    Jx = np.zeros((4, layout.dim))
+    Jx[3, layout.pos] = n
+    for j, dRj in enumerate(euler_rate_jacobians(theta)):
+        dn = dRj @ n_b
+        Jx[:3, 3 + j] = dn
+        Jx[3, 3 + j] = dn @ t
+    cross = Jx @ P
+    cov = cross @ Jx.T + Jfit @ C @ Jfit.T
+    return np.append(n, d), cross, cov
+
+
+# ------------------------------------------------------------------------------------------ the filter
+
+def _chol(P: FloatArray) -> FloatArray:
+    """Cholesky factor of a covariance; tiny negative eigenvalues from rounding are lifted (jitter)."""
+    try:
+        return np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(0.5 * (P + P.T))
+        floor = max(float(w.max()), 1e-30) * 1e-15
+        return np.linalg.cholesky((V * np.maximum(w, floor)) @ V.T)
+
+
+class _Run:
+    """The state of one IEKF run (one object per run() call)."""
+
+    def __init__(self, ctx: EstimationContext) -> None:
+        cfg: EstimationConfig = ctx.config
+        self.ctx, self.cfg = ctx, cfg
+        self.layout = StateLayout()
+        self.system = SystemModel(cfg.process, ctx.dt_s)
+        self.x = initial_state(self.layout, ctx.initial)
+        self.P = initial_covariance(self.layout, cfg.initial)
+        self.max_iter = cfg.iekf.max_iterations
+        self.tol = cfg.iekf.tolerance
+        self.gate_k = cfg.iekf.innovation_gate_k
+        self.constraint_ids = set(cfg.constraints.facades)
+        self.method = cfg.constraints.method
+        self.cons = self._make_constraints(ctx)
+        self.init_epoch: dict[str, int] = {}
+        self.t_prev: float | None = None
+
+    def _make_constraints(self, ctx: EstimationContext) -> Constraints:
+        cc = self.cfg.constraints
+        ref = None
+        if cc.relation != "vertical":
+            if cc.reference_facade is None:
+                raise ConfigError(f"relation '{cc.relation}' needs constraints.reference_facade",
+                                  "constraints.reference_facade")
+            if ctx.model is None:
+                raise ConfigError("a reference facade needs the building model in the context",
+                                  "constraints.reference_facade")
+            try:
+                ref = ctx.model.facade(cc.reference_facade).plane.n
+            except (KeyError, ValueError, IndexError):
+                raise ConfigError(f"reference facade '{cc.reference_facade}' not in the building model",
+                                  "constraints.reference_facade") from None
+        return Constraints(cc.relation, ref)
+
+    # -------------------------------------------------------------------------------------------- one epoch
+    def step(self, ep: Epoch) -> dict:
+        lay = self.layout
+        if self.t_prev is not None:
+            self.x, self.P = self.system.predict(lay, self.x, self.P, effective_dt(self.t_prev, ep.time_s,
+                                                                                  self.ctx.dt_s))
+        self.t_prev = ep.time_s
+        info = {"iterations": 0, "n_points": 0, "n_planes": 0, "active": False, "gated": 0, "rejected": 0,
+                "plane_ids": frozenset()}
+        if ep.points_b.shape[0]:
+            pose = Pose(self.x[lay.pos].copy(), self.x[lay.rot].copy())
+            asg = self.ctx.assigner.assign(ep.points_b, pose, self.P[lay.pose, lay.pose].copy())
+        else:
+            asg = Assignment.empty()
+        info["rejected"] = int(asg.n_rejected)
+        fixed, plane_rows, point_plane = self._blocks(asg, ep, info)
+        obs = ep.pose_obs if self.cfg.use_pose_information else None
+        n_rows = (fixed.n if fixed else 0) + (plane_rows.n if plane_rows else 0)
+        if n_rows == 0 and obs is None:
+            if info["active"]:          # a plane was just initialised: hold the constraints
+                self._enforce()
+            return info
+        if self.gate_k is not None and n_rows:
+            fixed, plane_rows, point_plane = self._gate(fixed, plane_rows, point_plane, info)
+            n_rows = (fixed.n if fixed else 0) + (plane_rows.n if plane_rows else 0)
+        info["iterations"] = self._update(fixed, plane_rows, obs, linear=(n_rows == 0))
+        if self.layout.n_planes and self.method == "projection":
+            self._enforce()
+        used = np.unique(point_plane)
+        info["n_points"] = int(point_plane.shape[0])
+        info["n_planes"] = int(used.shape[0])
+        info["plane_ids"] = frozenset(asg.plane_ids[i] for i in used)
+        if plane_rows is not None and plane_rows.n:
+            info["active"] = True
+        return info
+
+    def _blocks(self, asg: Assignment, ep: Epoch, info: dict):
+        """Split the assignment into fixed-plane rows and constraint-plane rows (initialising new planes)."""
+        if asg.n_points == 0:
+            return None, None, np.zeros(0, dtype=int)
+        kinds = asg.plane_kind
+        con_planes = [i for i, k in enumerate(kinds) if k == "constraint"]
+        pidx = asg.plane_index
+        if not con_planes:
+            return (_FixedRows(asg.points_b, asg.normals, asg.offsets, asg.sigma_m), None, pidx)
+        is_con = np.zeros(len(kinds), dtype=bool)
+        is_con[con_planes] = True
+        pt_con = is_con[pidx]
+        fixed_mask = ~pt_con
+        fixed = _FixedRows(asg.points_b[fixed_mask], asg.normals[fixed_mask], asg.offsets[fixed_mask],
+                           asg.sigma_m[fixed_mask])
+        state_idx = np.full(len(kinds), -1)
+        for i in con_planes:
+            pid = asg.plane_ids[i]
+            if pid not in self.constraint_ids:
+                log.warning("plane %s of kind 'constraint' is not in constraints.facades; used anyway", pid)
+            if self.layout.has_plane(pid):
+                state_idx[i] = self.layout.plane_index(pid)
+                continue
+            sel = pidx == i
+            res = init_plane(asg.points_b[sel], asg.sigma_m[sel], self.layout, self.x, self.P,
+                             asg.normals[sel][0])
+            if res is None:
+                log.debug("epoch %d: constraint facade %s not initialised (points do not span a plane)",
+                          ep.index, pid)
+                continue
+            plane, cross, cov = res
+            cov = cov + self.cfg.process.plane**2 * np.eye(4)   # no state is exactly known: radial variance
+            self.layout, self.x, self.P = grow(self.layout, self.x, self.P, pid, plane, cross, cov)
+            self.init_epoch[pid] = ep.index
+            info["active"] = True
+        con_pts = pt_con & (state_idx[pidx] >= 0)
+        plane_rows = None
+        if np.any(con_pts):
+            plane_rows = _PlaneRows(asg.points_b[con_pts], state_idx[pidx[con_pts]], asg.sigma_m[con_pts])
+        point_plane = np.concatenate([pidx[fixed_mask], pidx[con_pts]])
+        return fixed, plane_rows, point_plane
+
+    def _gate(self, fixed, plane_rows, point_plane, info):
+        """Drop points whose innovation |h(x^-)| exceeds k sqrt(a P^- a^T + sigma^2)."""
+        lay, x, P = self.layout, self.x, self.P
+        keeps = []
+        if fixed is not None and fixed.n:
+            R, dR = euler_to_matrix(x[lay.rot]), euler_rate_jacobians(x[lay.rot])
+            h, A = fixed.rows(x[lay.pos], np.column_stack([R.ravel()] + [d.ravel() for d in dR]))
+            s = np.einsum("ij,ij->i", A @ P[lay.pose, lay.pose], A) + 1.0 / fixed.weights
+            keep = np.abs(h) <= self.gate_k * np.sqrt(s)
+            fixed.subset(keep)
+            keeps.append(keep)
+        if plane_rows is not None and plane_rows.n:
+            R, dR = euler_to_matrix(x[lay.rot]), euler_rate_jacobians(x[lay.rot])
+            h, A = plane_rows.rows(lay, x, R, dR)
+            s = np.einsum("ij,ij->i", A @ P, A) + 1.0 / plane_rows.weights
+            keep = np.abs(h) <= self.gate_k * np.sqrt(s)
+            plane_rows.subset(keep)
+            keeps.append(keep)
+        if keeps:
+            keep_all = np.concatenate(keeps)
+            info["gated"] = int((~keep_all).sum())
+            point_plane = point_plane[keep_all]
+        return fixed, plane_rows, point_plane
+
+    def _update(self, fixed, plane_rows, obs, linear: bool) -> int:
+        """The iterated implicit update in information form; returns the number of iterations."""
+        lay = self.layout
+        u = lay.dim
+        x_minus, P_minus = self.x, self.P
+        L = _chol(P_minus)
+        I = np.eye(u)
+        pose = lay.pose
+        if obs is not None:
+            w_obs = np.empty(6)
+            w_obs[:3] = 1.0 / obs.sigma_position_m**2
+            w_obs[3:] = 1.0 / obs.sigma_orientation_rad**2
+            z = np.concatenate([np.asarray(obs.t, dtype=float), np.asarray(obs.theta, dtype=float)])
+        perfect = self.method == "perfect_measurement" and lay.n_planes > 0
+        xm = x_minus
+        iterations = 0
+        max_iter = 1 if linear and not perfect else self.max_iter
+        for it in range(max_iter):
+            iterations = it + 1
+            J = np.zeros((u, u))
+            grad = np.zeros(u)
+            if (fixed is not None and fixed.n) or (plane_rows is not None and plane_rows.n):
+                theta = xm[lay.rot]
+                R = euler_to_matrix(theta)
+                dR = euler_rate_jacobians(theta)
+                if fixed is not None and fixed.n:
+                    M9 = np.column_stack([R.ravel(), dR[0].ravel(), dR[1].ravel(), dR[2].ravel()])
+                    h, A = fixed.rows(xm[lay.pos], M9)
+                    Aw = A * fixed.weights[:, None]
+                    J[pose, pose] += Aw.T @ A
+                    grad[pose] += Aw.T @ h
+                if plane_rows is not None and plane_rows.n:
+                    h, A = plane_rows.rows(lay, xm, R, dR)
+                    Aw = A * plane_rows.weights[:, None]
+                    J += Aw.T @ A
+                    grad += Aw.T @ h
+            if obs is not None:
+                r = np.empty(6)                       # h_pose(x_m) = [t, theta] - z, angle wrapped
+                r[:3] = xm[lay.pos] - z[:3]
+                r[3:] = wrap_angle(xm[lay.rot] - z[3:])
+                J[pose, pose] += np.diag(w_obs)
+                grad[pose] += w_obs * r
+            delta = x_minus - xm
+            delta[lay.rot] = wrap_angle(delta[lay.rot])
+            Minv = np.linalg.inv(I + L.T @ J @ L)
+            P_plus = L @ Minv @ L.T
+            x_new = x_minus - P_plus @ (grad + J @ delta)
+            if perfect:
+                x_new, P_plus = perfect_measurement(lay, xm, x_new, P_plus, self.cons)
+            change = x_new - xm
+            change[lay.rot] = wrap_angle(change[lay.rot])
+            xm = x_new
+            if np.max(np.abs(change)) < self.tol:
+                break
+        if perfect:   # polish: the zero-noise rows relinearised at the result until g = 0
+            for _ in range(_PROJ_MAX_ITER):
+                g, _ = self.cons.evaluate(lay, xm)
+                if np.max(np.abs(g)) < _PROJ_TOL:
+                    break
+                xm, P_plus = perfect_measurement(lay, xm, xm, P_plus, self.cons)
+        xm = xm.copy()
+        xm[lay.rot] = wrap_angle(xm[lay.rot])
+        self.x, self.P = xm, 0.5 * (P_plus + P_plus.T)
+        return iterations
+
+    def _enforce(self) -> None:
+        if self.layout.n_planes == 0:
+            return
+        if self.method == "projection":
+            self.x, self.P = project_constraints(self.layout, self.x, self.P, self.cons)
+        else:
+            for _ in range(_PROJ_MAX_ITER):
+                g, _ = self.cons.evaluate(self.layout, self.x)
+                if np.max(np.abs(g)) < _PROJ_TOL:
+                    break
+                self.x, self.P = perfect_measurement(self.layout, self.x, self.x, self.P, self.cons)
+
+    def planes(self) -> tuple[dict, dict]:
+        lay = self.layout
+        est = {pid: self.x[lay.plane(c)].tolist() for c, pid in enumerate(lay.plane_ids)}
+        sig = {pid: np.sqrt(np.clip(np.diag(self.P[lay.plane(c), lay.plane(c)]), 0, None)).tolist()
+               for c, pid in enumerate(lay.plane_ids)}
+        return est, sig
+
+
+class IEKF:
+    """The thesis IEKF (registry name `iekf`); settings from ctx.config (iekf, process, constraints)."""
+
+    name = "iekf"
+
+    def run(self, epochs: Sequence[Epoch], ctx: EstimationContext,
+            progress: ProgressCallback | None = None) -> EstimationResult:
+        """Filter the epochs in order; progress(1) is called after each epoch (tqdm.update style)."""
+        K = len(epochs)
+        times = np.empty(K)
+        pos = np.empty((K, 3))
+        eul = np.empty((K, 3))
+        covs = np.empty((K, 6, 6))
+        iters = np.zeros(K, dtype=int)
+        npts = np.zeros(K, dtype=int)
+        npl = np.zeros(K, dtype=int)
+        active = np.zeros(K, dtype=bool)
+        gated = np.zeros(K, dtype=int)
+        rejected = np.zeros(K, dtype=int)
+        plane_ids: list[frozenset[str]] = []
+        start = time.perf_counter()
+        run = _Run(ctx)
+        lay = run.layout
+        for k, ep in enumerate(epochs):
+            info = run.step(ep)
+            lay = run.layout
+            x = run.x
+            if not np.all(np.isfinite(x)):
+                raise EstimationError("state is not finite (divergence)", "iekf", epoch=ep.index, variable="x")
+            times[k] = ep.time_s
+            pos[k] = x[lay.pos]
+            eul[k] = x[lay.rot]
+            covs[k] = run.P[lay.pose, lay.pose]
+            iters[k], npts[k], npl[k] = info["iterations"], info["n_points"], info["n_planes"]
+            active[k], gated[k], rejected[k] = info["active"], info["gated"], info["rejected"]
+            plane_ids.append(info["plane_ids"])
+            if progress is not None:
+                progress(1)
+        runtime = time.perf_counter() - start
+        est, sig = run.planes()
+        diagnostics = {
+            "constraint_active": active,
+            "constraint_planes": est,
+            "constraint_plane_sigmas": sig,
+            "constraint_init_epoch": dict(run.init_epoch),
+            "n_gated": gated,
+            "n_rejected": rejected,
+        }
+        log.debug("iekf: %d epochs, %.3f s, mean %.1f iterations", K, runtime, float(iters.mean()) if K else 0.0)
+        return EstimationResult(
+            name=self.name, times_s=times, positions=pos, euler_rad=eul, covariances=covs, n_points=npts,
+            n_planes=npl, iterations=iters, runtime_s=runtime, complete=True, diagnostics=diagnostics,
+            assigned_plane_ids=tuple(plane_ids))

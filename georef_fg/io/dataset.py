@@ -1,0 +1,537 @@
+"""The dataset on disk (docs/dataset-format.md): `dataset.toml` plus open formats.
+
+A dataset directory holds the building model (CityGML/CityJSON), the DTM (GeoTIFF/XYZ), one LAS/LAZ file per
+scanner (points in the scanner frame, GPS time, scanner id = point_source_id), the pose information, the
+laser-tracker reference and (simulation only) the true trajectory as CSV. Everything is converted into the
+world frame (local ENU at the dataset's origin) at load time; the scans are streamed epoch by epoch.
+
+Epoch k covers the GPS times [t_k, t_{k+1}) (the last one [t_K-1, t_K-1 + 1/rate)); a point belongs to the
+epoch whose interval contains its time. Pose angles in the CSV files refer to the project CRS grid axes
+(kappa from grid east); in memory they refer to the world ENU axes (kappa_world = kappa_grid - gamma, the
+meridian convergence at the origin).
+"""
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from georef_fg.conventions import FloatArray, Pose, euler_to_matrix
+from georef_fg.errors import DataError, GeorefError
+
+log = logging.getLogger(__name__)
+
+FORMAT = "georef_fg-dataset"
+FORMAT_VERSION = 1
+DATASET_FILE = "dataset.toml"
+REFERENCE_COLUMNS = ("time", "east", "north", "up")
+
+
+@dataclass(frozen=True)
+class ScannerCalibration:
+    """Mount of one scanner: p_b = R_bs @ p_s + t_bs (body frame m); file: its scan file (relative to root)."""
+
+    id: int
+    name: str
+    R_bs: FloatArray
+    t_bs: FloatArray
+    file: str
+    type: str = ""
+
+
+@dataclass(frozen=True)
+class PoseTrack:
+    """times_s (K,); t (K,3) world m; theta (K,3) rad (world ENU axes); kind 'riegl'|'artificial'|'truth'|..."""
+
+    times_s: FloatArray
+    t: FloatArray
+    theta: FloatArray
+    kind: str
+
+
+@dataclass(frozen=True)
+class ReferenceTrack:
+    """Laser tracker: times_s (M,); xyz (M,3) world m of the reflector (CCR); lever_arm_b (3,) body frame m."""
+
+    times_s: FloatArray
+    xyz: FloatArray
+    lever_arm_b: FloatArray
+
+
+@dataclass(frozen=True)
+class RawEpoch:
+    """One epoch's raw points: points_s (N,3) scanner frame m (each point in its own scanner's frame),
+    scanner_id (N,) int, gps_time (N,) s."""
+
+    index: int
+    time_s: float
+    points_s: FloatArray
+    scanner_id: np.ndarray
+    gps_time: FloatArray | None = None
+
+
+@dataclass
+class Dataset:
+    root: Path
+    name: str
+    frame: Any                       # georef_fg.crs.LocalFrame
+    epoch_times_s: FloatArray
+    rate_hz: float | None
+    scanners: list[ScannerCalibration]
+    model: Any                       # BuildingModel
+    dtm: Any                         # DTM
+    pose_info: PoseTrack | None
+    reference: ReferenceTrack | None
+    truth: PoseTrack | None
+    initial_pose: Pose
+    metadata: dict = field(default_factory=dict)
+    estimation_config_path: Path | None = None
+    platform: str = ""
+
+    @property
+    def n_epochs(self) -> int:
+        return int(len(self.epoch_times_s))
+
+    def iter_epochs(self, epochs: int | None = None, chunk_size: int = 200_000) -> Iterator[RawEpoch]:
+        """Stream the epochs (the first `epochs` of them) from the scan files; memory: one chunk per scanner."""
+        K = self.n_epochs if epochs is None else min(int(epochs), self.n_epochs)
+        if K <= 0:
+            return
+        times = self.epoch_times_s[:K]
+        dt = (1.0 / self.rate_hz) if self.rate_hz else (float(np.median(np.diff(self.epoch_times_s)))
+                                                       if self.n_epochs > 1 else 1.0)
+        t_end = float(times[-1] + dt) if K == self.n_epochs else float(self.epoch_times_s[K])
+        streams = [_epoch_stream(self.root / sc.file, sc.id, times, t_end, chunk_size) for sc in self.scanners]
+        pending: list[tuple[int, Any] | None] = [next(s, None) for s in streams]
+        for k in range(K):
+            parts_p, parts_s, parts_t = [], [], []
+            for i, s in enumerate(streams):
+                while pending[i] is not None and pending[i][0] == k:
+                    _, (p, sid, t) = pending[i]
+                    parts_p.append(p), parts_s.append(sid), parts_t.append(t)
+                    pending[i] = next(s, None)
+            if parts_p:
+                P = np.concatenate(parts_p)
+                S = np.concatenate(parts_s)
+                T = np.concatenate(parts_t)
+            else:
+                P, S, T = np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros(0)
+            yield RawEpoch(k, float(times[k]), P, S, T)
+        for s in streams:
+            s.close()
+
+
+def _epoch_stream(path: Path, sid_default: int, times: FloatArray, t_end: float, chunk_size: int
+                  ) -> Iterator[tuple[int, tuple[FloatArray, np.ndarray, FloatArray]]]:
+    """(epoch index, (points, scanner ids, times)) per epoch that has points, in epoch order."""
+    from georef_fg.io.scans import iter_scan_chunks
+
+    last_t = -np.inf
+    for chunk in iter_scan_chunks(path, chunk_size, require_gps_time=True):
+        t = chunk.gps_time
+        if len(t) == 0:
+            continue
+        if t[0] < last_t or np.any(np.diff(t) < 0):
+            raise DataError("GPS times of the points are not sorted (non-monotonic); sort the file by time",
+                            path)
+        last_t = float(t[-1])
+        if t[0] >= t_end:
+            return
+        sid = chunk.scanner_id if chunk.scanner_id is not None else np.full(len(t), sid_default)
+        k = np.searchsorted(times, t, side="right") - 1
+        keep = (k >= 0) & (t < t_end)
+        if not keep.all():
+            k, t, P, sid = k[keep], t[keep], chunk.points[keep], sid[keep]
+        else:
+            P = chunk.points
+        if len(k) == 0:
+            continue
+        cuts = np.flatnonzero(np.diff(k)) + 1
+        starts = np.r_[0, cuts]
+        ends = np.r_[cuts, len(k)]
+        for a, b in zip(starts, ends):
+            yield int(k[a]), (P[a:b], np.asarray(sid[a:b], dtype=np.int64), t[a:b])
+
+
+# ------------------------------------------------------------------------------------------------ reading
+
+def _dataset_toml(path: str | Path) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        p = p / DATASET_FILE
+    if not p.is_file():
+        raise DataError(f"no {DATASET_FILE} (not a dataset directory)", p)
+    return p
+
+
+def _read_toml(p: Path) -> dict:
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as e:
+        raise DataError(f"not valid TOML ({e})", p) from None
+
+
+def _need(d: dict, key: str, src: Path, where: str = "") -> Any:
+    if key not in d:
+        raise DataError(f"missing key '{where}{key}'", src)
+    return d[key]
+
+
+def _file(root: Path, rel: str, what: str) -> Path:
+    p = root / rel
+    if not p.is_file():
+        raise DataError(f"{what} file missing (named in {DATASET_FILE})", p)
+    return p
+
+
+def _vec(v: Any, n: int, key: str, src: Path) -> FloatArray:
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise DataError(f"'{key}' must be {n} finite numbers", src)
+    return a
+
+
+def convergence_rad(frame: Any) -> float:
+    from georef_fg.crs import heading_convergence_rad
+
+    return heading_convergence_rad(frame)
+
+
+def read_pose_csv(path: Path, frame: Any, kind: str) -> PoseTrack:
+    """Pose CSV (project CRS, grid-referenced angles) -> PoseTrack in the world frame."""
+    from georef_fg.io.trajectory import read_trajectory_csv
+
+    tr = read_trajectory_csv(path)
+    t = frame.to_local(tr.t)
+    theta = tr.theta.copy()
+    theta[:, 2] = np.asarray((theta[:, 2] - convergence_rad(frame) + np.pi) % (2 * np.pi) - np.pi)
+    return PoseTrack(tr.times_s, t, theta, kind)
+
+
+def write_pose_csv(path: Path, frame: Any, times: FloatArray, t: FloatArray, theta: FloatArray) -> Path:
+    from georef_fg.io.trajectory import write_trajectory_csv
+
+    th = np.asarray(theta, float).copy()
+    th[:, 2] = (th[:, 2] + convergence_rad(frame) + np.pi) % (2 * np.pi) - np.pi
+    return write_trajectory_csv(path, times, frame.to_project(t), th)
+
+
+def read_reference_csv(path: Path, frame: Any, lever_arm_b: FloatArray) -> ReferenceTrack:
+    """CSV with columns time, east, north, up (project CRS); '#' lines ignored; times strictly increasing."""
+    with open(path, newline="", encoding="utf-8", errors="replace") as fh:
+        rows = [(i + 1, r) for i, r in enumerate(csv.reader(fh)) if r and not r[0].lstrip().startswith("#")]
+    if not rows:
+        raise DataError("empty reference file (no header row)", path)
+    header = [h.strip() for h in rows[0][1]]
+    missing = [c for c in REFERENCE_COLUMNS if c not in header]
+    if missing:
+        raise DataError(f"missing column(s) {', '.join(missing)} (expected {', '.join(REFERENCE_COLUMNS)})", path)
+    idx = [header.index(c) for c in REFERENCE_COLUMNS]
+    data = np.empty((len(rows) - 1, 4))
+    for k, (ln, r) in enumerate(rows[1:]):
+        try:
+            data[k] = [float(r[i]) for i in idx]
+        except (ValueError, IndexError) as e:
+            raise DataError(f"line {ln}: bad row ({e})", path) from None
+    d = np.diff(data[:, 0])
+    if np.any(~np.isfinite(data)) or np.any(d <= 0):
+        bad = int(np.flatnonzero(~(d > 0))[0]) + 1 if np.any(~(d > 0)) else 0
+        raise DataError(f"line {rows[bad + 1][0]}: times must be finite and strictly increasing "
+                        "(non-monotonic)", path)
+    return ReferenceTrack(data[:, 0], frame.to_local(data[:, 1:]), np.asarray(lever_arm_b, float))
+
+
+def write_reference_csv(path: Path, frame: Any, times: FloatArray, xyz: FloatArray) -> Path:
+    P = frame.to_project(xyz)
+    with open(path, "w", newline="") as fh:
+        fh.write("time,east,north,up\n")
+        for i in range(len(times)):
+            fh.write(f"{times[i]:.9f},{P[i, 0]:.6f},{P[i, 1]:.6f},{P[i, 2]:.6f}\n")
+    return path
+
+
+def _epoch_times(doc: dict, root: Path, src: Path) -> tuple[FloatArray, float | None]:
+    ep = _need(doc, "epochs", src)
+    rate = ep.get("rate_hz")
+    if "file" in ep:
+        p = _file(root, ep["file"], "epoch times")
+        try:
+            times = np.loadtxt(p, delimiter=",", skiprows=1, usecols=0, ndmin=1, comments="#")
+        except ValueError as e:
+            raise DataError(f"cannot read epoch times ({e})", p) from None
+        d = np.diff(times)
+        if np.any(~np.isfinite(times)) or np.any(d <= 0):
+            raise DataError("epoch times must be finite and strictly increasing (non-monotonic)", p)
+        return times, (float(rate) if rate else None)
+    if rate is None:
+        raise DataError("[epochs] needs 'rate_hz' and 'count' or 'file'", src)
+    n = int(_need(ep, "count", src, "epochs."))
+    if n < 1 or not rate > 0:
+        raise DataError("[epochs] count must be >= 1 and rate_hz > 0", src)
+    t0 = float(ep.get("start_time_s", 0.0))
+    return t0 + np.arange(n) / float(rate), float(rate)
+
+
+def load_dataset(path: str | Path, epochs: int | None = None) -> Dataset:
+    """Read `dataset.toml` (or a directory holding it) and everything it names into the world frame.
+
+    epochs: keep only the first N epochs (and the trajectories up to their end). Missing files, broken
+    files and non-monotonic times are DataError (or ModelFileError) naming the file.
+    """
+    from georef_fg.crs import LocalFrame
+    from georef_fg.io.building_model import read_building_model
+    from georef_fg.io.dtm import read_dtm
+
+    src = _dataset_toml(path)
+    root = src.parent
+    doc = _read_toml(src)
+    if doc.get("format", FORMAT) != FORMAT:
+        raise DataError(f"format '{doc.get('format')}' is not '{FORMAT}'", src)
+    fr = _need(doc, "frame", src)
+    try:
+        frame = LocalFrame.from_dict(fr, src)
+    except GeorefError as e:
+        raise DataError(f"[frame]: {e.message}", src) from None
+    times, rate = _epoch_times(doc, root, src)
+    if epochs is not None:
+        times = times[:max(int(epochs), 0)]
+    if len(times) == 0:
+        raise DataError("no epochs", src)
+    dt = 1.0 / rate if rate else (float(np.median(np.diff(times))) if len(times) > 1 else 1.0)
+    t_last = float(times[-1]) + 0.5 * dt
+
+    scanners = []
+    for i, s in enumerate(_need(doc, "scanners", src)):
+        w = f"scanners[{i}]."
+        if "R_bs" in s:
+            R = np.asarray(s["R_bs"], float).reshape(3, 3)
+        else:
+            R = euler_to_matrix(np.radians(_vec(s.get("boresight_deg", [0, 0, 0]), 3, w + "boresight_deg", src)))
+        f = str(_need(s, "file", src, w))
+        _file(root, f, f"scan (scanner {s.get('name', i)})")
+        scanners.append(ScannerCalibration(int(_need(s, "id", src, w)), str(s.get("name", f"scanner{i}")), R,
+                                           _vec(_need(s, "lever_arm_m", src, w), 3, w + "lever_arm_m", src), f,
+                                           str(s.get("type", ""))))
+    if len({s.id for s in scanners}) != len(scanners):
+        raise DataError("scanner ids must be unique", src)
+
+    mfile = _file(root, str(_need(_need(doc, "model", src), "file", src, "model.")), "building model")
+    model = read_building_model(mfile, frame=frame)
+    dfile = _file(root, str(_need(_need(doc, "dtm", src), "file", src, "dtm.")), "DTM")
+    dtm = read_dtm(dfile, frame=frame)
+
+    def cut_track(tr: PoseTrack) -> PoseTrack:
+        m = tr.times_s <= t_last
+        return PoseTrack(tr.times_s[m], tr.t[m], tr.theta[m], tr.kind)
+
+    pose_info = None
+    if "pose_information" in doc:
+        pi = doc["pose_information"]
+        pose_info = cut_track(read_pose_csv(_file(root, str(_need(pi, "file", src, "pose_information.")),
+                                                  "pose information"), frame, str(pi.get("kind", "gnss_imu"))))
+    reference = None
+    if "reference" in doc:
+        rf = doc["reference"]
+        lever = _vec(rf.get("lever_arm_m", [0, 0, 0]), 3, "reference.lever_arm_m", src)
+        r = read_reference_csv(_file(root, str(_need(rf, "file", src, "reference.")), "reference"), frame, lever)
+        m = r.times_s <= t_last
+        reference = ReferenceTrack(r.times_s[m], r.xyz[m], r.lever_arm_b)
+    truth = None
+    if "truth" in doc:
+        truth = cut_track(read_pose_csv(_file(root, str(_need(doc["truth"], "file", src, "truth.")), "truth"),
+                                        frame, "truth"))
+    meta = dict(doc.get("metadata", {}))
+    ip = doc.get("initial_pose")
+    if ip is not None:
+        t0 = frame.to_local(_vec(_need(ip, "position", src, "initial_pose."), 3, "initial_pose.position", src))
+        th0 = np.radians(_vec(_need(ip, "theta_deg", src, "initial_pose."), 3, "initial_pose.theta_deg", src))
+        th0[2] = (th0[2] - convergence_rad(frame) + math.pi) % (2 * math.pi) - math.pi
+        if "velocity_mps" in ip:
+            meta["initial_velocity_mps"] = _vec(ip["velocity_mps"], 3, "initial_pose.velocity_mps", src).tolist()
+        if "angular_velocity_degps" in ip:
+            meta["initial_angular_velocity_radps"] = np.radians(
+                _vec(ip["angular_velocity_degps"], 3, "initial_pose.angular_velocity_degps", src)).tolist()
+        initial = Pose(t0, th0)
+    elif pose_info is not None and len(pose_info.times_s):
+        initial = Pose(pose_info.t[0].copy(), pose_info.theta[0].copy())
+    else:
+        raise DataError("no [initial_pose] and no pose information to start from", src)
+    est = None
+    if "estimation" in doc and "file" in doc["estimation"]:
+        est = _file(root, str(doc["estimation"]["file"]), "estimation settings")
+    return Dataset(root=root, name=str(doc.get("name", root.name)), frame=frame, epoch_times_s=times,
+                   rate_hz=rate, scanners=scanners, model=model, dtm=dtm, pose_info=pose_info,
+                   reference=reference, truth=truth, initial_pose=initial, metadata=meta,
+                   estimation_config_path=est, platform=str(doc.get("platform", "")))
+
+
+# ---------------------------------------------------------------------------------------- describing
+
+def _trajectory_of(ds: Dataset) -> tuple[FloatArray | None, str]:
+    if ds.truth is not None and len(ds.truth.times_s) > 1:
+        return ds.truth.t, "truth"
+    if ds.reference is not None and len(ds.reference.times_s) > 1:
+        return ds.reference.xyz, "reference"
+    if ds.pose_info is not None and len(ds.pose_info.times_s) > 1:
+        return ds.pose_info.t, "pose_information"
+    return None, "none"
+
+
+def _scanner_summary(scanners: list[ScannerCalibration]) -> str:
+    types: dict[str, int] = {}
+    for s in scanners:
+        types[s.type or s.name] = types.get(s.type or s.name, 0) + 1
+    return ", ".join(f"{n} x {t}" for t, n in types.items())
+
+
+def describe_dataset(path: str | Path, plot_dir: str | Path | None = None, voxel_m: float = 0.25,
+                     epochs: int | None = None) -> dict[str, Any]:
+    """Table 5.1 statistics of a dataset (a scenario TOML is simulated first, cached).
+
+    Keys: name, platform, scanners, scanner_names, epochs, rate_hz, duration_s, trajectory_length_m (sum of
+    3-D distances between epochs of the truth, else the reference, else the pose information),
+    trajectory_source, captured_points_median, subsampled_points_median (voxel_m grid in the body frame),
+    voxel_m, pose_information, reference, crs, origin, model_facades, dtm_nodes; with plot_dir also `plots`.
+    """
+    p = Path(path)
+    if p.is_file() and p.suffix.lower() == ".toml" and p.name != DATASET_FILE:
+        p = _simulated(p)
+    ds = load_dataset(p, epochs=epochs)
+    captured, sub = [], []
+    mid = ds.n_epochs // 2
+    mid_epoch = None
+    for ep in ds.iter_epochs():
+        captured.append(len(ep.points_s))
+        if len(ep.points_s):
+            pb = _to_body(ep, ds.scanners)
+            keys = np.floor(pb / voxel_m).astype(np.int64)
+            sub.append(len(np.unique(keys, axis=0)))
+        else:
+            sub.append(0)
+        if ep.index == mid:
+            mid_epoch = ep
+    traj, source = _trajectory_of(ds)
+    length = float(np.linalg.norm(np.diff(traj, axis=0), axis=1).sum()) if traj is not None else None
+    out: dict[str, Any] = {
+        "name": ds.name,
+        "platform": ds.platform,
+        "scanners": _scanner_summary(ds.scanners),
+        "scanner_names": [s.name for s in ds.scanners],
+        "epochs": ds.n_epochs,
+        "rate_hz": ds.rate_hz,
+        "duration_s": float(ds.epoch_times_s[-1] - ds.epoch_times_s[0]),
+        "trajectory_length_m": length,
+        "trajectory_source": source,
+        "captured_points_median": float(np.median(captured)) if captured else 0.0,
+        "subsampled_points_median": float(np.median(sub)) if sub else 0.0,
+        "voxel_m": voxel_m,
+        "pose_information": None if ds.pose_info is None else ds.pose_info.kind,
+        "reference": None if ds.reference is None else "laser_tracker",
+        "crs": ds.frame.to_dict()["crs"],
+        "origin": [float(v) for v in ds.frame.origin],
+        "model_facades": len(ds.model.facades),
+        "dtm_nodes": list(ds.dtm.heights.shape),
+    }
+    if plot_dir is not None:
+        out["plots"] = [str(q) for q in plot_dataset(ds, Path(plot_dir), mid_epoch)]
+    return out
+
+
+def _to_body(ep: RawEpoch, scanners: list[ScannerCalibration]) -> FloatArray:
+    pb = np.empty_like(ep.points_s)
+    for sc in scanners:
+        m = ep.scanner_id == sc.id
+        if m.any():
+            pb[m] = ep.points_s[m] @ sc.R_bs.T + sc.t_bs
+    return pb
+
+
+def _simulated(scenario: Path) -> Path:
+    """A scenario file -> its simulated dataset in the cache ($GEOREF_FG_CACHE or ~/.cache/georef_fg)."""
+    import os
+
+    from georef_fg.pipeline import simulate_cached
+
+    root = Path(os.environ.get("GEOREF_FG_CACHE", str(Path.home() / ".cache" / "georef_fg")))
+    return simulate_cached(scenario, root)
+
+
+def plot_dataset(ds: Dataset, out_dir: Path, epoch: RawEpoch | None) -> list[Path]:
+    """PNGs: plan view of the model walls/roofs, the true world (simulated datasets) and the trajectories;
+    one epoch's point cloud in the world frame (with the truth, else the pose information) coloured by height."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    fig, ax = plt.subplots(figsize=(9, 9))
+    true_file = ds.metadata.get("true_world_file")
+    if true_file and (ds.root / true_file).is_file():
+        from georef_fg._o3d import o3d
+
+        mesh = o3d.io.read_triangle_mesh(str(ds.root / true_file))
+        V = np.asarray(mesh.vertices)
+        T = np.asarray(mesh.triangles)
+        C = V[T].mean(axis=1)
+        ax.scatter(C[:, 0], C[:, 1], s=0.3, c="tab:orange", alpha=0.4, label="true world (details, clutter)")
+    for f in ds.model.facades:
+        P = np.vstack([f.polygon, f.polygon[:1]])
+        if f.kind == "wall":
+            ax.plot(P[:, 0], P[:, 1], "k-", lw=0.8)
+        elif f.kind == "roof":
+            ax.plot(P[:, 0], P[:, 1], "-", color="0.7", lw=0.4)
+    cid = set(ds.metadata.get("constraint_facade_candidates", []))
+    for f in ds.model.facades:
+        if f.id in cid:
+            P = np.vstack([f.polygon, f.polygon[:1]])
+            ax.plot(P[:, 0], P[:, 1], "m-", lw=2.5, label=f"constraint facade {f.id}")
+    for tr, style, lab in ((ds.truth, "g-", "truth"), (ds.pose_info, "b.", "pose information")):
+        if tr is not None:
+            ax.plot(tr.t[:, 0], tr.t[:, 1], style, ms=1, lw=1.2, label=f"{lab} ({tr.kind})")
+    if ds.reference is not None:
+        ax.plot(ds.reference.xyz[:, 0], ds.reference.xyz[:, 1], "r--", lw=0.8, label="laser tracker")
+    ax.set_aspect("equal")
+    ax.set_xlabel("east [m] (world frame)")
+    ax.set_ylabel("north [m]")
+    ax.set_title(f"{ds.name}: model walls (black), roofs (grey), trajectories")
+    ax.legend(loc="upper right", fontsize=7, markerscale=5)
+    p = out_dir / f"{ds.name}_plan.png"
+    fig.savefig(p, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    paths.append(p)
+    if epoch is not None and len(epoch.points_s):
+        track = ds.truth if ds.truth is not None else ds.pose_info
+        pb = _to_body(epoch, ds.scanners)
+        if track is not None:
+            k = int(np.argmin(np.abs(track.times_s - epoch.time_s)))
+            pw = pb @ euler_to_matrix(track.theta[k]).T + track.t[k]
+            frame_name = f"world, {track.kind} pose"
+        else:
+            pw, frame_name = pb, "body"
+        fig = plt.figure(figsize=(13, 6))
+        ax1 = fig.add_subplot(1, 2, 1)
+        sc = ax1.scatter(pw[:, 0], pw[:, 1], c=pw[:, 2], s=1, cmap="jet")
+        ax1.set_aspect("equal")
+        ax1.set_title(f"epoch {epoch.index}: {len(pw)} points, plan ({frame_name})")
+        fig.colorbar(sc, ax=ax1, label="up [m]")
+        ax2 = fig.add_subplot(1, 2, 2, projection="3d")
+        ax2.scatter(pw[:, 0], pw[:, 1], pw[:, 2], c=epoch.scanner_id, s=1, cmap="coolwarm")
+        ax2.set_title("3-D view, colour = scanner")
+        try:
+            ax2.set_box_aspect(np.ptp(pw, axis=0) + 1e-3)
+        except Exception:  # pragma: no cover - old matplotlib
+            pass
+        p = out_dir / f"{ds.name}_epoch{epoch.index}.png"
+        fig.savefig(p, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        paths.append(p)
+    return paths

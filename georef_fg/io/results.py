@@ -1,0 +1,321 @@
+"""The results directory on disk (ARCHITECTURE.md "Results on disk"): writers and readers.
+
+Files (all written atomically: a temporary file in the same folder, then `os.replace`):
+- `summary.json`: {"dataset", "config", "version", "preprocess_s", "estimators": {name: {...}}}; no NaN
+  (non-finite numbers are written as null).
+- `trajectory_<name>.csv`: columns TRAJECTORY_COLUMNS; positions in the PROJECT CRS (metres), angles in
+  degrees; the standard deviations are those of the estimator in the local ENU axes (m, deg).
+- `trajectory_<name>.tum`: `t tx ty tz qx qy qz qw` (TUM format, space separated, no header), positions in the
+  project CRS, quaternion of R(theta) body -> local ENU world, Hamilton convention, qw >= 0.
+- `covariance_<name>.npy`: (K, 6, 6) float64 covariances [e, n, u, omega, phi, kappa] (m, rad), local ENU;
+  used by the NEES evaluation (the CSV has only the standard deviations).
+- `reference.csv`: the laser-tracker reference `time, east, north, up` (project CRS) — the same format
+  `georef-fg evaluate --reference FILE` accepts; `truth.csv` (simulation only): the true trajectory in the
+  trajectory CSV format.
+
+Orientation note: omega/phi/kappa (and the TUM quaternion) refer to the local ENU axes at the project origin,
+not to the project CRS's grid axes (they differ by the meridian convergence, well below 0.1 deg over a project).
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from georef_fg.conventions import FloatArray, euler_to_matrix, matrix_to_euler
+from georef_fg.errors import DataError
+
+TRAJECTORY_COLUMNS = ("time", "east", "north", "up", "omega_deg", "phi_deg", "kappa_deg",
+                      "sigma_east", "sigma_north", "sigma_up", "sigma_omega_deg", "sigma_phi_deg",
+                      "sigma_kappa_deg", "n_points", "n_planes")
+REFERENCE_COLUMNS = ("time", "east", "north", "up")
+SUMMARY_FILE = "summary.json"
+
+
+# --------------------------------------------------------------------------------------------- atomic writes
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write `data` to `path` via a temporary file in the same folder and os.replace (never a half file)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return p
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+# ------------------------------------------------------------------------------------------- trajectory table
+@dataclass(frozen=True)
+class TrajectoryTable:
+    """One trajectory as stored in `trajectory_<name>.csv`; K rows.
+
+    times_s (K,); xyz (K,3) PROJECT CRS m; euler_deg (K,3) (omega, phi, kappa) deg w.r.t. local ENU;
+    sigmas (K,6) [e, n, u (m), omega, phi, kappa (deg)] in the local ENU axes; n_points, n_planes (K,) int.
+    """
+
+    times_s: FloatArray
+    xyz: FloatArray
+    euler_deg: FloatArray
+    sigmas: FloatArray
+    n_points: np.ndarray
+    n_planes: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.times_s.shape[0])
+
+
+def trajectory_table(times_s: FloatArray, xyz_project: FloatArray, euler_rad: FloatArray,
+                     covariances: FloatArray | None, n_points: np.ndarray | None = None,
+                     n_planes: np.ndarray | None = None) -> TrajectoryTable:
+    """Build a TrajectoryTable from arrays (euler in rad, covariances (K,6,6) in m/rad, local ENU)."""
+    K = len(times_s)
+    if covariances is None:
+        sig = np.zeros((K, 6))
+    else:
+        sig = np.sqrt(np.clip(np.diagonal(np.asarray(covariances, float), axis1=1, axis2=2), 0.0, None))
+    sig = sig.copy()
+    sig[:, 3:] = np.degrees(sig[:, 3:])
+    zeros = np.zeros(K, dtype=int)
+    return TrajectoryTable(np.asarray(times_s, float), np.asarray(xyz_project, float),
+                           np.degrees(np.asarray(euler_rad, float)), sig,
+                           zeros if n_points is None else np.asarray(n_points, dtype=int),
+                           zeros if n_planes is None else np.asarray(n_planes, dtype=int))
+
+
+def _check_finite(table: TrajectoryTable, path: Path) -> None:
+    for label, arr in (("time", table.times_s), ("position", table.xyz), ("orientation", table.euler_deg),
+                       ("standard deviation", table.sigmas)):
+        if not np.all(np.isfinite(arr)):
+            bad = int(np.argwhere(~np.isfinite(np.asarray(arr).reshape(len(table), -1)))[0, 0])
+            raise DataError(f"non-finite {label} at row {bad}: refusing to write NaN/inf", path)
+
+
+def format_trajectory_csv(table: TrajectoryTable) -> str:
+    """CSV text: header TRAJECTORY_COLUMNS; time %.6f s, coordinates %.6f m, angles %.9f deg, sigmas %.6e."""
+    buf = io.StringIO()
+    buf.write(",".join(TRAJECTORY_COLUMNS) + "\n")
+    for k in range(len(table)):
+        e, n, u = table.xyz[k]
+        o, p, ka = table.euler_deg[k]
+        s = table.sigmas[k]
+        buf.write(f"{table.times_s[k]:.6f},{e:.6f},{n:.6f},{u:.6f},{o:.9f},{p:.9f},{ka:.9f},"
+                  f"{s[0]:.6e},{s[1]:.6e},{s[2]:.6e},{s[3]:.6e},{s[4]:.6e},{s[5]:.6e},"
+                  f"{int(table.n_points[k])},{int(table.n_planes[k])}\n")
+    return buf.getvalue()
+
+
+def write_trajectory_csv(path: str | Path, table: TrajectoryTable) -> Path:
+    p = Path(path)
+    _check_finite(table, p)
+    return atomic_write_text(p, format_trajectory_csv(table))
+
+
+def _read_csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError("file not found", path) from None
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise DataError("empty CSV file", path)
+    header = [h.strip().lower() for h in lines[0].split(",")]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise DataError(f"missing column(s) {', '.join(missing)} (header: {', '.join(header)})", path)
+    try:
+        data = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]], dtype=float)
+    except ValueError as e:
+        raise DataError(f"not a numeric CSV ({e})", path) from None
+    if data.size == 0:
+        data = np.zeros((0, len(header)))
+    if data.shape[1] != len(header):
+        raise DataError(f"rows have {data.shape[1]} values, the header {len(header)}", path)
+    if not np.all(np.isfinite(data)):
+        raise DataError("non-finite values in CSV", path)
+    return {h: data[:, i] for i, h in enumerate(header)}
+
+
+def read_trajectory_csv(path: str | Path) -> TrajectoryTable:
+    """Read a `trajectory_<name>.csv` (any column order; the TRAJECTORY_COLUMNS must be present)."""
+    p = Path(path)
+    c = _read_csv_columns(p, TRAJECTORY_COLUMNS)
+    return TrajectoryTable(
+        times_s=c["time"],
+        xyz=np.column_stack([c["east"], c["north"], c["up"]]),
+        euler_deg=np.column_stack([c["omega_deg"], c["phi_deg"], c["kappa_deg"]]),
+        sigmas=np.column_stack([c["sigma_east"], c["sigma_north"], c["sigma_up"], c["sigma_omega_deg"],
+                                c["sigma_phi_deg"], c["sigma_kappa_deg"]]),
+        n_points=c["n_points"].astype(int), n_planes=c["n_planes"].astype(int))
+
+
+# ------------------------------------------------------------------------------------------------------- TUM
+def matrix_to_quaternion(R: FloatArray) -> FloatArray:
+    """(N,3,3) rotation matrices -> (N,4) unit quaternions (qx, qy, qz, qw), Hamilton, qw >= 0."""
+    M = np.asarray(R, dtype=float).reshape(-1, 3, 3)
+    q = np.empty((M.shape[0], 4))
+    for i, m in enumerate(M):  # Shepperd's method: numerically safe branch per matrix (K is small)
+        tr = np.trace(m)
+        if tr > 0:
+            s = 2.0 * math.sqrt(tr + 1.0)
+            w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
+        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+            s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+            w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
+        elif m[1, 1] > m[2, 2]:
+            s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+            w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
+        else:
+            s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+            w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
+        v = np.array([x, y, z, w])
+        v /= np.linalg.norm(v)
+        q[i] = -v if v[3] < 0 else v
+    return q
+
+
+def quaternion_to_matrix(q: FloatArray) -> FloatArray:
+    """(N,4) (qx, qy, qz, qw) -> (N,3,3)."""
+    Q = np.asarray(q, dtype=float).reshape(-1, 4)
+    Q = Q / np.linalg.norm(Q, axis=1, keepdims=True)
+    x, y, z, w = Q.T
+    R = np.empty((Q.shape[0], 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def format_tum(table: TrajectoryTable) -> str:
+    """TUM text: one line `t tx ty tz qx qy qz qw` per pose, no header."""
+    q = matrix_to_quaternion(euler_to_matrix(np.radians(table.euler_deg).reshape(-1, 3)))
+    lines = [f"{table.times_s[k]:.6f} {table.xyz[k, 0]:.6f} {table.xyz[k, 1]:.6f} {table.xyz[k, 2]:.6f} "
+             f"{q[k, 0]:.12f} {q[k, 1]:.12f} {q[k, 2]:.12f} {q[k, 3]:.12f}\n" for k in range(len(table))]
+    return "".join(lines)
+
+
+def write_tum(path: str | Path, table: TrajectoryTable) -> Path:
+    p = Path(path)
+    _check_finite(table, p)
+    return atomic_write_text(p, format_tum(table))
+
+
+def read_tum(path: str | Path) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """-> times (K,), xyz (K,3) project CRS, euler_rad (K,3) from the quaternions."""
+    p = Path(path)
+    try:
+        rows = [ln.split() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    except FileNotFoundError:
+        raise DataError("file not found", p) from None
+    if any(len(r) != 8 for r in rows):
+        raise DataError("TUM lines must have 8 values: t tx ty tz qx qy qz qw", p)
+    a = np.array(rows, dtype=float).reshape(-1, 8)
+    return a[:, 0], a[:, 1:4], matrix_to_euler(quaternion_to_matrix(a[:, 4:8])).reshape(-1, 3)
+
+
+# ----------------------------------------------------------------------------------------- reference, cov
+def write_reference_csv(path: str | Path, times_s: FloatArray, xyz_project: FloatArray) -> Path:
+    """`time, east, north, up` (project CRS), the format `georef-fg evaluate --reference` reads."""
+    xyz = np.asarray(xyz_project, float).reshape(-1, 3)
+    if not (np.all(np.isfinite(xyz)) and np.all(np.isfinite(times_s))):
+        raise DataError("non-finite reference values: refusing to write NaN/inf", path)
+    body = "".join(f"{t:.6f},{x:.6f},{y:.6f},{z:.6f}\n" for t, (x, y, z) in zip(times_s, xyz))
+    return atomic_write_text(path, ",".join(REFERENCE_COLUMNS) + "\n" + body)
+
+
+def read_reference_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
+    """-> times (M,), xyz (M,3) project CRS. Extra columns are ignored."""
+    p = Path(path)
+    c = _read_csv_columns(p, REFERENCE_COLUMNS)
+    if len(c["time"]) < 2:
+        raise DataError("a reference needs at least two rows", p)
+    order = np.argsort(c["time"], kind="stable")
+    return c["time"][order], np.column_stack([c["east"], c["north"], c["up"]])[order]
+
+
+def write_covariances(path: str | Path, covariances: FloatArray) -> Path:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(covariances, dtype=np.float64), allow_pickle=False)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def read_covariances(path: str | Path) -> FloatArray | None:
+    p = Path(path)
+    if not p.is_file():
+        return None
+    return np.load(p, allow_pickle=False)
+
+
+# --------------------------------------------------------------------------------------------------- summary
+def to_jsonable(obj: Any) -> Any:
+    """Recursively convert numpy types/arrays/paths/tuples to JSON types; non-finite floats -> None."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        items = sorted(obj) if isinstance(obj, (set, frozenset)) else obj
+        return [to_jsonable(v) for v in items]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, Path):
+        return str(obj)
+    if obj is None or isinstance(obj, str):
+        return obj
+    return str(obj)
+
+
+def write_summary(results_dir: str | Path, summary: dict[str, Any]) -> Path:
+    text = json.dumps(to_jsonable(summary), indent=2, allow_nan=False)
+    return atomic_write_text(Path(results_dir) / SUMMARY_FILE, text + "\n")
+
+
+def read_summary(results_dir: str | Path) -> dict[str, Any]:
+    p = Path(results_dir) / SUMMARY_FILE
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DataError("no summary.json: not a results directory", p) from None
+    except json.JSONDecodeError as e:
+        raise DataError(f"broken JSON ({e})", p) from None
+
+
+def trajectory_paths(results_dir: str | Path, name: str) -> tuple[Path, Path, Path]:
+    """(csv, tum, covariance npy) paths of estimator `name`."""
+    d = Path(results_dir)
+    return d / f"trajectory_{name}.csv", d / f"trajectory_{name}.tum", d / f"covariance_{name}.npy"
+
+
+def list_trajectories(results_dir: str | Path) -> list[str]:
+    """Estimator names with a trajectory CSV in the folder, sorted."""
+    return sorted(p.name[len("trajectory_"):-len(".csv")] for p in Path(results_dir).glob("trajectory_*.csv"))

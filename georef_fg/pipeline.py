@@ -1,0 +1,586 @@
+"""The run pipeline: dataset -> epochs -> estimators -> results directory -> evaluation.
+
+`run()` reads as its list of steps; each step is a small function usable on its own (from Python or a
+notebook). `run_from_cli()` adds what only the command line needs: simulating a scenario file first (cached),
+the summary table on stdout and the HTML report.
+
+Frames and units: epochs carry body-frame points (m); estimates are in the world frame (local ENU, m, rad);
+the results directory holds project-CRS coordinates (georef_fg.io.results).
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import json
+import logging
+import shutil
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+import georef_fg
+from georef_fg.config import EstimationConfig, deg, load_estimation_config
+from georef_fg.errors import ConfigError, DataError, EstimationError, GeorefError
+from georef_fg.estimators.base import (Assigner, Epoch, EstimationContext, EstimationResult, Estimator,
+                                       InitialState, PoseObservation)
+from georef_fg.estimators.registry import ESTIMATORS, get_estimator
+from georef_fg.io import results as rio
+
+log = logging.getLogger(__name__)
+
+#: Name of the pseudo-estimator that is the pose information itself (GNSS/IMU), evaluated like the filters.
+POSE_NAME = "pose"
+SMOOTHED_SUFFIX = "-smoothed"
+CHECKPOINT_DIR = ".checkpoints"
+
+
+@dataclass(frozen=True)
+class PreprocessStats:
+    """What prepare_epochs did: epochs, points read / finite / kept per epoch (medians), dropped non-finite,
+    wall time (s)."""
+
+    epochs: int
+    median_points_captured: float
+    median_points_subsampled: float
+    dropped_nonfinite: int
+    preprocess_s: float
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """out_dir: the results directory; summary: the content of summary.json; results: estimator name ->
+    EstimationResult of this run (estimators resumed from checkpoints are absent); failed: name -> error."""
+
+    out_dir: Path
+    summary: dict[str, Any]
+    results: dict[str, EstimationResult] = field(default_factory=dict)
+    failed: dict[str, str] = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------------ progress
+class _NullBar:
+    """A progress bar that does nothing (null object instead of `if progress:` everywhere)."""
+
+    n = 0
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+
+    def close(self) -> None:
+        pass
+
+
+@contextmanager
+def _progress_bar(enabled: bool, total: int, desc: str) -> Iterator[Any]:
+    if enabled:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=desc, unit="epoch", file=sys.stderr, leave=False, dynamic_ncols=True)
+    else:
+        bar = _NullBar()
+    try:
+        yield bar
+    finally:
+        bar.close()
+
+
+# ------------------------------------------------------------------------------------------------- sources
+def scenario_cache_key(scenario_path: Path, seed: int | None, epochs: int | None) -> str:
+    """Content hash of the scenario file + seed + epochs (a changed scenario is simulated again)."""
+    h = hashlib.sha256(Path(scenario_path).read_bytes())
+    h.update(f"|seed={seed}|epochs={epochs}|v={georef_fg.__version__}".encode())
+    return h.hexdigest()[:16]
+
+
+def simulate_cached(scenario_path: Path, cache_root: Path, epochs: int | None = None, seed: int | None = None,
+                    progress: bool = False) -> Path:
+    """Simulate `scenario_path` into `cache_root/<stem>-<key>` unless that dataset already exists.
+
+    The simulation writes into a temporary sibling folder that is renamed when complete, so a killed run never
+    leaves a half dataset that would be reused.
+    """
+    from georef_fg.sim.config import load_scenario
+    from georef_fg.sim.scenarios import simulate
+
+    scenario = load_scenario(scenario_path)
+    seed = scenario.seed if seed is None else seed
+    key = scenario_cache_key(scenario_path, seed, epochs)
+    target = cache_root / f"{Path(scenario_path).stem}-s{seed}-e{epochs or 'all'}-{key}"
+    if (target / "dataset.toml").is_file():
+        log.info("reusing simulated dataset %s", target)
+        return target
+    cache_root.mkdir(parents=True, exist_ok=True)
+    tmp = cache_root / f".{target.name}.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    log.info("simulating %s (seed %s, epochs %s) into %s", scenario_path, seed, epochs, target)
+    written = Path(simulate(Path(scenario_path), tmp, seed=seed, epochs=epochs, progress=progress))
+    if written.resolve() != tmp.resolve():  # simulate() may write into a subfolder
+        tmp = written
+    if target.exists():
+        shutil.rmtree(target)
+    tmp.rename(target)
+    return target
+
+
+def default_cache_root(out: Path) -> Path:
+    """Cache of simulated datasets: `<out>/../.cache` (shared by sibling results directories)."""
+    return Path(out).resolve().parent / ".cache"
+
+
+def resolve_source(source: Path, out: Path, epochs: int | None, progress: bool) -> tuple[Path, Path | None]:
+    """(dataset directory, scenario file or None). A SCENARIO.toml is simulated first (cached)."""
+    source = Path(source)
+    if not source.exists():
+        raise DataError("no such scenario file or dataset directory", source)
+    if source.is_file() and source.suffix.lower() == ".toml" and source.name != "dataset.toml":
+        return simulate_cached(source, default_cache_root(out), epochs=epochs, progress=progress), source
+    if source.is_file() and source.name == "dataset.toml":
+        return source.parent, None
+    if source.is_dir():
+        return source, None
+    raise DataError("expected a SCENARIO.toml or a dataset directory", source)
+
+
+def load_run_config(dataset: Any, scenario_path: Path | None, config_path: Path | None) -> EstimationConfig:
+    """--config file > the scenario's [estimation] table > the dataset's copied one > defaults."""
+    if config_path is not None:
+        return load_estimation_config(config_path)
+    if scenario_path is not None:
+        from georef_fg.sim.config import load_scenario
+
+        return load_scenario(scenario_path).estimation
+    cfg_path = getattr(dataset, "estimation_config_path", None)
+    if cfg_path is not None and Path(cfg_path).is_file():
+        return load_estimation_config(cfg_path)
+    log.warning("no estimation settings in the dataset or on the command line: using the defaults")
+    return EstimationConfig()
+
+
+# ------------------------------------------------------------------------------------------------- epochs
+def _pose_track_at(track: Any, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A PoseTrack at given times: (t (K,3), theta (K,3) rad); exact sample where times match, else linear
+    (angles unwrapped), clamped at the ends."""
+    tt = np.asarray(track.times_s, float)
+    t = np.asarray(track.t, float)
+    th = np.unwrap(np.asarray(track.theta, float), axis=0)
+    idx = np.searchsorted(tt, times_s)
+    idx_c = np.clip(idx, 0, len(tt) - 1)
+    exact = np.isclose(tt[idx_c], times_s, rtol=0.0, atol=1e-9)
+    if np.all(exact):
+        return t[idx_c], np.asarray(track.theta, float)[idx_c]
+    pos = np.column_stack([np.interp(times_s, tt, t[:, i]) for i in range(3)])
+    ang = np.column_stack([np.interp(times_s, tt, th[:, i]) for i in range(3)])
+    from georef_fg.conventions import wrap_angle
+
+    return pos, np.asarray(wrap_angle(ang)).reshape(-1, 3)
+
+
+def calibrate_points(points_s: np.ndarray, scanner_id: np.ndarray, scanners: Sequence[Any]) -> np.ndarray:
+    """Scanner -> body frame: p_b = R_bs p_s + t_bs per scanner id; (N,3) m -> (N,3) m."""
+    pts = np.asarray(points_s, float).reshape(-1, 3)
+    sid = np.asarray(scanner_id).reshape(-1)
+    out = np.empty_like(pts)
+    known = np.zeros(pts.shape[0], dtype=bool)
+    for sc in scanners:
+        m = sid == sc.id
+        if np.any(m):
+            out[m] = pts[m] @ np.asarray(sc.R_bs, float).T + np.asarray(sc.t_bs, float)
+            known |= m
+    if not np.all(known):
+        bad = sorted(set(np.unique(sid[~known]).tolist()))
+        raise DataError(f"points of unknown scanner id(s) {bad}", "dataset.toml")
+    return out
+
+
+def prepare_epochs_with_stats(dataset: Any, cfg: EstimationConfig, epochs: int | None = None
+                              ) -> tuple[list[Epoch], PreprocessStats]:
+    """Read, calibrate to the body frame, drop non-finite points, voxel-subsample, attach pose information."""
+    from georef_fg.objectspace.subsample import voxel_subsample
+
+    t0 = time.perf_counter()
+    raw = list(dataset.iter_epochs(epochs))
+    times = np.array([r.time_s for r in raw], dtype=float)
+    pose_t = pose_th = None
+    if cfg.use_pose_information and getattr(dataset, "pose_info", None) is not None and len(raw):
+        pose_t, pose_th = _pose_track_at(dataset.pose_info, times)
+    sp, so = cfg.measurement.sigma_position_m, deg(cfg.measurement.sigma_orientation_deg)
+    out: list[Epoch] = []
+    captured, kept, dropped = [], [], 0
+    for k, r in enumerate(raw):
+        pts_s = np.asarray(r.points_s, float).reshape(-1, 3)
+        sid = np.asarray(r.scanner_id).reshape(-1)
+        finite = np.all(np.isfinite(pts_s), axis=1)
+        dropped += int((~finite).sum())
+        pts_s, sid = pts_s[finite], sid[finite]
+        pts_b = calibrate_points(pts_s, sid, dataset.scanners)
+        if pts_b.shape[0]:
+            idx = voxel_subsample(pts_b, cfg.assignment.voxel_size_m, sid)
+            pts_b, sid = pts_b[idx], sid[idx]
+        captured.append(int(finite.size))
+        kept.append(int(pts_b.shape[0]))
+        obs = None
+        if pose_t is not None:
+            obs = PoseObservation(t=pose_t[k].copy(), theta=pose_th[k].copy(), sigma_position_m=sp,
+                                  sigma_orientation_rad=so)
+        out.append(Epoch(index=int(r.index), time_s=float(r.time_s), points_b=pts_b, scanner_id=sid,
+                         pose_obs=obs))
+    if dropped:
+        log.warning("dropped %d non-finite (NaN/inf) points in %d epochs", dropped, len(raw))
+    stats = PreprocessStats(epochs=len(out), median_points_captured=float(np.median(captured)) if captured else 0.0,
+                            median_points_subsampled=float(np.median(kept)) if kept else 0.0,
+                            dropped_nonfinite=dropped, preprocess_s=time.perf_counter() - t0)
+    return out, stats
+
+
+def prepare_epochs(dataset: Any, cfg: EstimationConfig, epochs: int | None = None) -> list[Epoch]:
+    """The epoch stream every estimator consumes (see prepare_epochs_with_stats)."""
+    return prepare_epochs_with_stats(dataset, cfg, epochs)[0]
+
+
+# ------------------------------------------------------------------------------------------- components
+def get_assigner(dataset: Any, cfg: EstimationConfig) -> Assigner:
+    """The points -> planes assigner on the dataset's building model and DTM."""
+    from georef_fg.objectspace.assignment import PlaneAssigner
+
+    return PlaneAssigner(dataset.model, dataset.dtm, cfg.assignment, cfg.measurement, cfg.constraints.facades)
+
+
+def epoch_interval(dataset: Any, epochs: Sequence[Epoch]) -> float:
+    """dt (s): 1 / rate_hz, or the median epoch interval when no rate is given."""
+    rate = getattr(dataset, "rate_hz", None)
+    if rate:
+        return 1.0 / float(rate)
+    t = np.array([e.time_s for e in epochs])
+    if t.size < 2:
+        raise DataError("cannot derive the epoch interval: no rate and fewer than two epochs", dataset.root)
+    return float(np.median(np.diff(t)))
+
+
+def make_context(dataset: Any, cfg: EstimationConfig, assigner: Assigner, dt_s: float) -> EstimationContext:
+    """x_0 from the dataset's given start pose (velocities from its metadata if present, else zero)."""
+    meta = getattr(dataset, "metadata", None) or {}
+    v0 = np.asarray(meta.get("initial_velocity_mps", (0.0, 0.0, 0.0)), float).reshape(3)
+    w0 = np.asarray(meta.get("initial_angular_velocity_radps", (0.0, 0.0, 0.0)), float).reshape(3)
+    initial = InitialState(pose=dataset.initial_pose, velocity_mps=v0, angular_velocity_radps=w0)
+    return EstimationContext(config=cfg, assigner=assigner, initial=initial, dt_s=dt_s, model=dataset.model)
+
+
+def pose_pseudo_result(dataset: Any, epochs: Sequence[Epoch], cfg: EstimationConfig) -> EstimationResult | None:
+    """The pose information at the epoch times as an EstimationResult (covariance from its configured sigmas)."""
+    track = getattr(dataset, "pose_info", None)
+    if track is None or not epochs:
+        return None
+    times = np.array([e.time_s for e in epochs], dtype=float)
+    t, th = _pose_track_at(track, times)
+    var = np.r_[np.full(3, cfg.measurement.sigma_position_m ** 2),
+                np.full(3, deg(cfg.measurement.sigma_orientation_deg) ** 2)]
+    K = times.size
+    zeros = np.zeros(K, dtype=int)
+    return EstimationResult(name=POSE_NAME, times_s=times, positions=t, euler_rad=th,
+                            covariances=np.tile(np.diag(var), (K, 1, 1)), n_points=zeros, n_planes=zeros.copy(),
+                            iterations=zeros.copy(), runtime_s=0.0,
+                            diagnostics={"kind": getattr(track, "kind", "")})
+
+
+def run_estimator(estimator: Estimator, epochs: Sequence[Epoch], ctx: EstimationContext,
+                  progress: bool = False) -> tuple[EstimationResult, float]:
+    """Run one estimator over the epochs; returns (result, wall time s including its assignment)."""
+    with _progress_bar(progress, len(epochs), estimator.name) as bar:
+        t0 = time.perf_counter()
+        result = estimator.run(epochs, ctx, progress=bar.update)
+        wall = time.perf_counter() - t0
+    return result, wall
+
+
+# --------------------------------------------------------------------------------------- results writing
+def finite_rows(result: EstimationResult) -> np.ndarray:
+    """(K,) bool: epochs whose pose and covariance diagonal are finite."""
+    diag = np.diagonal(np.asarray(result.covariances, float), axis1=1, axis2=2)
+    return (np.all(np.isfinite(result.positions), axis=1) & np.all(np.isfinite(result.euler_rad), axis=1)
+            & np.all(np.isfinite(diag), axis=1) & np.isfinite(result.times_s))
+
+
+def write_estimate(out_dir: Path, name: str, result: EstimationResult, frame: Any) -> int:
+    """trajectory_<name>.csv/.tum and covariance_<name>.npy; epochs with non-finite values are left out
+    (counted, returned, logged)."""
+    ok = finite_rows(result)
+    n_bad = int((~ok).sum())
+    if n_bad:
+        log.warning("%s: %d epochs with non-finite pose or covariance left out of the results", name, n_bad)
+    xyz = np.asarray(frame.to_project(result.positions[ok]), float).reshape(-1, 3)
+    table = rio.trajectory_table(result.times_s[ok], xyz, result.euler_rad[ok], result.covariances[ok],
+                                 result.n_points[ok], result.n_planes[ok])
+    csv_path, tum_path, cov_path = rio.trajectory_paths(out_dir, name)
+    rio.write_trajectory_csv(csv_path, table)
+    rio.write_tum(tum_path, table)
+    rio.write_covariances(cov_path, np.asarray(result.covariances, float)[ok])
+    return n_bad
+
+
+def _distinct_planes(result: EstimationResult) -> tuple[int | None, int | None]:
+    if not result.assigned_plane_ids:
+        return None, None
+    ids: set[str] = set().union(*result.assigned_plane_ids)
+    dtm = sum(1 for i in ids if str(i).startswith("dtm:"))
+    return len(ids) - dtm, dtm
+
+
+def _scalar_diagnostics(diag: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in diag.items():
+        if isinstance(v, (bool, int, float, str, np.integer, np.floating, np.bool_)):
+            out[k] = v
+    return out
+
+
+def estimator_stats(result: EstimationResult, wall_s: float, duration_s: float, n_nonfinite: int) -> dict[str, Any]:
+    """The run-time part of an estimator's summary entry (evaluation adds the accuracy metrics)."""
+    facades, cells = _distinct_planes(result)
+    np_ = np.asarray(result.n_points, float)
+    nl = np.asarray(result.n_planes, float)
+    it = np.asarray(result.iterations, float)
+    return {
+        "runtime_s": wall_s,
+        "estimator_runtime_s": float(result.runtime_s),
+        "realtime_factor": duration_s / wall_s if wall_s > 0 else None,
+        "epochs": result.epochs,
+        "complete": bool(result.complete),
+        "nonfinite_epochs": n_nonfinite,
+        "mean_assigned_points": float(np_.mean()) if np_.size else 0.0,
+        "median_assigned_points": float(np.median(np_)) if np_.size else 0.0,
+        "mean_assigned_planes": float(nl.mean()) if nl.size else 0.0,
+        "median_assigned_planes": float(np.median(nl)) if nl.size else 0.0,
+        "distinct_facades": facades,
+        "distinct_dtm_cells": cells,
+        "mean_iterations": float(it.mean()) if it.size else 0.0,
+        "diagnostics": _scalar_diagnostics(result.diagnostics),
+    }
+
+
+# ---------------------------------------------------------------------------------------- provenance
+def _git_revision() -> str | None:
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5)
+        if rev.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=5)
+        return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def versions() -> dict[str, str | None]:
+    """Versions of the package and the libraries that shape the numbers."""
+    out: dict[str, str | None] = {"georef_fg": georef_fg.__version__, "python": sys.version.split()[0]}
+    for dist in ("gtsam", "numpy", "scipy", "open3d-cpu", "pyproj"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[dist] = None
+    return out
+
+
+def _frame_dict(frame: Any) -> dict[str, Any] | None:
+    to_dict = getattr(frame, "to_dict", None)
+    return to_dict() if callable(to_dict) else None
+
+
+def _describe(dataset_path: Path | None, dataset: Any) -> dict[str, Any]:
+    """Table 5.1 statistics of the dataset (describe_dataset); a failure is logged, not fatal."""
+    info: dict[str, Any] = {"name": getattr(dataset, "name", None)}
+    if dataset_path is None:
+        return info
+    try:
+        from georef_fg.io.dataset import describe_dataset
+
+        info.update(describe_dataset(dataset_path))
+    except (GeorefError, ImportError, OSError, ValueError) as e:
+        log.warning("dataset statistics unavailable: %s", e)
+        info["error"] = str(e)
+    return info
+
+
+def _fingerprint(cfg: EstimationConfig, dataset_path: Path | None, epochs: int | None) -> str:
+    text = json.dumps({"cfg": cfg.model_dump(mode="json"), "dataset": str(dataset_path), "epochs": epochs},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _write_auxiliary(out_dir: Path, dataset: Any) -> None:
+    """reference.csv and truth.csv (project CRS) so that evaluate/report need only the results directory."""
+    frame = dataset.frame
+    ref = getattr(dataset, "reference", None)
+    if ref is not None and len(ref.times_s) >= 2:
+        rio.write_reference_csv(out_dir / "reference.csv", np.asarray(ref.times_s, float),
+                                np.asarray(frame.to_project(np.asarray(ref.xyz, float)), float))
+    truth = getattr(dataset, "truth", None)
+    if truth is not None and len(truth.times_s):
+        tab = rio.trajectory_table(np.asarray(truth.times_s, float),
+                                   np.asarray(frame.to_project(np.asarray(truth.t, float)), float),
+                                   np.asarray(truth.theta, float), None)
+        rio.write_trajectory_csv(out_dir / "truth.csv", tab)
+
+
+# --------------------------------------------------------------------------------------------------- run
+def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimator] | None, out_dir: Path, *,
+        epochs: int | None = None, progress: bool = False, resume: bool = False,
+        assigner: Assigner | None = None, dataset_path: Path | None = None, seed: int | None = None,
+        source: Path | None = None) -> RunResult:
+    """Run estimators on a dataset and write the results directory (ARCHITECTURE.md "Results on disk").
+
+    estimators: registry names or Estimator instances (default: cfg.estimators). The pose information, when the
+    dataset has one, is added as the pseudo-estimator "pose"; an isam2 result's diagnostics["smoothed"] is
+    written as "isam2-smoothed". A failing estimator is logged and recorded (summary "error"), the others run.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dataset_path = Path(dataset_path) if dataset_path is not None else getattr(dataset, "root", None)
+    names_or_est = list(estimators) if estimators else list(cfg.estimators)
+    fp = _fingerprint(cfg, dataset_path, epochs)
+    for item in names_or_est:
+        if isinstance(item, str) and item not in ESTIMATORS:
+            raise ConfigError(f"unknown estimator '{item}' (known: {', '.join(ESTIMATORS)})", "estimators")
+
+    # 1. the epoch stream (read, calibrate, subsample, pose information): shared, done once
+    epoch_list, pre = prepare_epochs_with_stats(dataset, cfg, epochs)
+    if not epoch_list:
+        raise DataError("the dataset has no epochs", dataset_path)
+    dt = epoch_interval(dataset, epoch_list)
+    duration = float(epoch_list[-1].time_s - epoch_list[0].time_s) + dt
+
+    # 2. the assigner and the estimation context
+    if assigner is None:
+        assigner = get_assigner(dataset, cfg)
+    ctx = make_context(dataset, cfg, assigner, dt)
+
+    # 3. the summary skeleton: dataset statistics, resolved config and provenance
+    summary: dict[str, Any] = {
+        "dataset": _describe(dataset_path, dataset),
+        "config": {
+            "estimation": cfg.model_dump(mode="json"),
+            "estimators": [e if isinstance(e, str) else e.name for e in names_or_est],
+            "dataset_path": None if dataset_path is None else str(Path(dataset_path).resolve()),
+            "source": None if source is None else str(Path(source).resolve()),
+            "seed": seed if seed is not None else (getattr(dataset, "metadata", None) or {}).get("seed"),
+            "epochs_requested": epochs,
+            "frame": _frame_dict(dataset.frame),
+            "reference_lever_arm_b": (None if getattr(dataset, "reference", None) is None
+                                      else np.asarray(dataset.reference.lever_arm_b, float).tolist()),
+            "fingerprint": fp,
+        },
+        "version": georef_fg.__version__,
+        "versions": versions(),
+        "git_revision": _git_revision(),
+        "preprocess_s": pre.preprocess_s,
+        "preprocess": {"epochs": pre.epochs, "duration_s": duration, "dt_s": dt,
+                       "median_points_captured": pre.median_points_captured,
+                       "median_points_subsampled": pre.median_points_subsampled,
+                       "dropped_nonfinite_points": pre.dropped_nonfinite},
+        "estimators": {},
+    }
+    _write_auxiliary(out_dir, dataset)
+    ckpt_dir = out_dir / CHECKPOINT_DIR
+    results: dict[str, EstimationResult] = {}
+    failed: dict[str, str] = {}
+
+    def record(name: str, result: EstimationResult, wall: float) -> None:
+        n_bad = write_estimate(out_dir, name, result, dataset.frame)
+        stats = estimator_stats(result, wall, duration, n_bad)
+        summary["estimators"][name] = stats
+        rio.atomic_write_text(ckpt_dir / f"{name}.json", json.dumps(
+            rio.to_jsonable({"fingerprint": fp, "stats": stats}), allow_nan=False))
+        results[name] = result
+
+    def resumed(name: str) -> bool:
+        ck = ckpt_dir / f"{name}.json"
+        if not (resume and ck.is_file() and rio.trajectory_paths(out_dir, name)[0].is_file()):
+            return False
+        data = json.loads(ck.read_text())
+        if data.get("fingerprint") != fp:
+            return False
+        summary["estimators"][name] = data["stats"]
+        log.info("%s: resumed from its checkpoint", name)
+        return True
+
+    # 4. the pose information as a pseudo-estimator
+    pose_res = pose_pseudo_result(dataset, epoch_list, cfg)
+    if pose_res is not None:
+        record(POSE_NAME, pose_res, 0.0)
+
+    # 5. every estimator on the same epochs
+    for item in names_or_est:
+        name = item if isinstance(item, str) else item.name
+        if resumed(name):
+            resumed(name + SMOOTHED_SUFFIX)  # the smoothed trajectory of an isam2 run, if it had one
+            continue
+        try:
+            est = get_estimator(item) if isinstance(item, str) else item
+            result, wall = run_estimator(est, epoch_list, ctx, progress)
+        except ImportError as e:
+            failed[name] = f"not available ({e})"
+            log.error("%s: not available: %s", name, e)
+            summary["estimators"][name] = {"error": failed[name]}
+            continue
+        except Exception as e:  # noqa: BLE001 - one broken estimator must not lose the others' results
+            failed[name] = f"{type(e).__name__}: {e}"
+            log.error("%s failed: %s", name, failed[name], exc_info=not isinstance(e, GeorefError))
+            summary["estimators"][name] = {"error": failed[name]}
+            continue
+        record(name, result, wall)
+        smoothed = result.diagnostics.get("smoothed")
+        if isinstance(smoothed, EstimationResult):
+            record(name + SMOOTHED_SUFFIX, smoothed, wall)
+
+    # 6. evaluation from the written files (the same path as `georef-fg evaluate`)
+    rio.write_summary(out_dir, summary)
+    from georef_fg.evaluation.summary import evaluate_results_dir
+
+    summary = evaluate_results_dir(out_dir)
+    return RunResult(out_dir=out_dir, summary=summary, results=results, failed=failed)
+
+
+def run_from_cli(source: Path, out: Path, estimators: Sequence[str] | None = None, epochs: int | None = None,
+                 config: Path | None = None, resume: bool = False, progress: bool = True,
+                 report: bool = True) -> RunResult:
+    """`georef-fg run`: simulate a scenario file first (cached), run, print the summary table, build the report.
+
+    Failed estimators are reported after everything else was written (EstimationError -> exit 1).
+    """
+    from georef_fg.evaluation.summary import format_summary_table
+    from georef_fg.io.dataset import load_dataset
+
+    dataset_path, scenario = resolve_source(Path(source), Path(out), epochs, progress)
+    dataset = load_dataset(dataset_path, epochs=epochs)
+    cfg = load_run_config(dataset, scenario, config)
+    seed = None
+    if scenario is not None:
+        from georef_fg.sim.config import load_scenario
+
+        seed = load_scenario(scenario).seed
+    res = run(dataset, cfg, estimators, Path(out), epochs=epochs, progress=progress, resume=resume,
+              dataset_path=dataset_path, seed=seed, source=Path(source))
+    print(format_summary_table(res.summary))
+    print(f"results written to {Path(out)}")
+    if report:
+        try:
+            from georef_fg.report.html import build_report
+
+            path = build_report(Path(out))
+            print(f"report written to {path}")
+        except Exception as e:  # noqa: BLE001 - the results stand without the report
+            log.debug("report failed", exc_info=True)
+            print(f"warning: report not built ({type(e).__name__}: {e}); the results are complete; "
+                  f"retry with `georef-fg report {out}`", file=sys.stderr)
+    if res.failed:
+        raise EstimationError("estimator(s) failed: " + "; ".join(f"{k}: {v}" for k, v in res.failed.items()),
+                              source=out)
+    return res

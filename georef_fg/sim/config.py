@@ -1,0 +1,251 @@
+"""Scenario configuration: frozen pydantic models loaded from a scenario TOML file.
+
+A scenario file has three parts: `name`, `seed`, a `[simulation]` table (this module) and an `[estimation]`
+table (georef_fg.config.EstimationConfig, the thesis's Table 5.2 values). Unknown keys are errors naming the
+key and the file. Units are in the field names (_m, _deg, _s, _hz); angles are degrees in files.
+
+Every effect by which the true world differs from the LoD-2 model is a field here with a documented default
+(docs/dataset-format.md, section "Simulation"), so a study can switch it off or scale it.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from georef_fg.config import EstimationConfig, parse_model, read_toml
+from georef_fg.errors import ConfigError
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+Vec3 = tuple[float, float, float]
+
+
+class FrameConfig(_Frozen):
+    """Project CRS and the local ENU origin (project CRS coordinates) the world is built around."""
+
+    crs: str = "EPSG:25832+7837"          # ETRS89 / UTM 32N + DHHN2016 height (NRW)
+    origin: Vec3 = (364560.0, 5621380.0, 55.0)  # a plausible spot in Bonn (NRW), metres
+
+
+class WorldEffects(_Frozen):
+    """How the true world differs from the LoD-2 model (all sizes in metres/degrees)."""
+
+    facade_offset_sigma_m: float = Field(0.03, ge=0)      # per-wall shift along its normal, N(0, sigma)
+    facade_tilt_sigma_deg: float = Field(0.2, ge=0)       # per-wall tilt about its bottom edge, N(0, sigma)
+    floor_height_m: float = Field(3.0, gt=0)
+    window_width_m: float = Field(1.2, gt=0)
+    window_height_m: float = Field(1.5, gt=0)
+    window_sill_m: float = Field(0.9, ge=0)               # above the floor level
+    window_spacing_m: float = Field(2.6, gt=0)            # centre to centre along the wall
+    window_recess_m: float = Field(0.15, ge=0)            # depth of window/door reveals (0: no openings)
+    door_width_m: float = Field(1.1, gt=0)
+    door_height_m: float = Field(2.2, gt=0)
+    door_probability: float = Field(0.3, ge=0, le=1)      # ground-floor window slot becomes a door
+    balcony_probability: float = Field(0.15, ge=0, le=1)  # per upper-floor window slot
+    balcony_depth_m: float = Field(1.2, gt=0)
+    balcony_width_m: float = Field(2.2, gt=0)
+    balcony_height_m: float = Field(1.1, gt=0)            # solid parapet box (slab + railing)
+    roof_overhang_m: float = Field(0.4, ge=0)             # eaves and gable ends beyond the walls
+    terrain_roughness_sigma_m: float = Field(0.01, ge=0)  # white noise on the true terrain nodes
+    terrain_true_resolution_m: float = Field(0.25, gt=0)  # node spacing of the true terrain mesh
+    curb_height_m: float = Field(0.12, ge=0)              # sidewalk above the road (urban canyon)
+    sidewalk_width_m: float = Field(2.5, ge=0)
+    parked_cars: int = Field(6, ge=0)
+    clutter_objects: int = Field(12, ge=0)                # bins, posts, boxes (urban canyon)
+    containers: int = Field(4, ge=0)                      # courtyard
+    material_stacks: int = Field(6, ge=0)                 # courtyard: stored material
+
+
+class UrbanCanyonWorld(_Frozen):
+    """A straight street with continuous building rows; facades almost all parallel to the street."""
+
+    kind: Literal["urban_canyon"] = "urban_canyon"
+    street_azimuth_deg: float = 8.0        # driving direction, clockwise from grid north
+    street_width_m: float = Field(17.0, gt=0)   # facade to facade
+    slope_percent: float = 1.0             # terrain rises along the street
+    cross_slope_percent: float = 0.5
+    # buildings along the street (lengths along the street, m); row starts at s = -8 m
+    west_building_lengths_m: tuple[float, ...] = (45.0, 12.0, 14.0)
+    east_building_lengths_m: tuple[float, ...] = (10.0, 9.0, 12.0, 8.0, 11.0, 9.0, 12.0)
+    east_setbacks_m: tuple[float, ...] = (0.0, 1.2, 0.0, -0.8, 0.5, 0.0, 1.5)   # house edges (transverse walls)
+    east_jutties: int = Field(3, ge=0)     # protruding bays (risalits) on the east facades
+    building_depth_m: tuple[float, float] = (11.0, 14.0)
+    eave_height_m: tuple[float, float] = (13.0, 19.0)
+    gable_probability: float = Field(0.6, ge=0, le=1)
+    roof_pitch_deg: tuple[float, float] = (30.0, 45.0)
+    row_start_m: float = -8.0
+    effects: WorldEffects = WorldEffects()
+
+
+class InnerCourtyardWorld(_Frozen):
+    """A closed courtyard: a ring of LoD-2 buildings around a yard with a gently sloping terrain."""
+
+    kind: Literal["inner_courtyard"] = "inner_courtyard"
+    yard_size_m: tuple[float, float] = (52.0, 40.0)   # east-west, north-south inner extent
+    buildings_per_side: tuple[int, int] = (4, 3)       # along east-west sides, along north-south sides
+    building_depth_m: tuple[float, float] = (10.0, 14.0)
+    eave_height_m: tuple[float, float] = (9.0, 17.0)
+    setback_m: float = Field(1.5, ge=0)                # max house-edge step
+    gable_probability: float = Field(0.5, ge=0, le=1)
+    roof_pitch_deg: tuple[float, float] = (30.0, 45.0)
+    slope_percent: tuple[float, float] = (1.5, -0.8)   # terrain slope east, north
+    effects: WorldEffects = WorldEffects(parked_cars=5, curb_height_m=0.0, sidewalk_width_m=0.0,
+                                         clutter_objects=0)
+
+
+class CityGMLWorld(_Frozen):
+    """A real LoD-2 model as the model; the true world adds the effects to its walls and roofs.
+
+    `model_path` may be absolute, relative to the scenario file, or start with `$GEOREF_FG_DATA/`.
+    """
+
+    kind: Literal["citygml"] = "citygml"
+    model_path: str
+    aoi_margin_m: float = Field(60.0, gt=0)            # model clipped to the waypoint bbox + margin
+    dtm_resolution_m: float = Field(1.0, gt=0)
+    effects: WorldEffects = WorldEffects(parked_cars=8, clutter_objects=10)
+
+
+WorldConfig = Annotated[Union[UrbanCanyonWorld, InnerCourtyardWorld, CityGMLWorld], Field(discriminator="kind")]
+
+
+class PlatformConfig(_Frozen):
+    """Platform and trajectory. Epoch k is at time start_time_s + k / rate_hz."""
+
+    kind: Literal["car", "drone"] = "car"
+    rate_hz: float = Field(100.0, gt=0)
+    epochs: int = Field(2482, ge=2)
+    start_time_s: float = 0.0
+    length_m: float = Field(44.1, gt=0)                 # 3-D length of the trajectory (sum over epochs)
+    start_along_m: float = 6.0                           # car: start position along the street
+    lateral_offset_m: float = -2.5                       # car: + left of the street axis
+    body_height_m: float = Field(1.0, gt=0)              # car: body origin above the road
+    speed_variation: float = Field(0.15, ge=0, lt=1)     # relative amplitude of the speed changes
+    lateral_wiggle_m: float = Field(0.10, ge=0)
+    bump_time_s: tuple[float, float] = (8.3, 8.7)        # car: bump (vertical jolt + pitch)
+    bump_height_m: float = 0.03
+    bump_pitch_deg: float = 0.8
+    altitude_m: tuple[float, float] = (6.0, 11.0)        # drone: min/max height above the yard
+    yard_inset_m: float = Field(9.0, gt=0)               # drone: distance of the loop from the walls
+    heading_amplitude_deg: float = Field(40.0, ge=0)     # drone: heading deviation from the track
+    waypoints: tuple[tuple[float, float], ...] = ()      # citygml world: project-CRS x, y of the route
+
+
+class ScannerConfig(_Frozen):
+    """One scanner: type, mount (lever arm t_bs in the body frame, boresight angles deg) and error model.
+
+    Riegl VQ-250: 2-D profiler, rays in the scanner y-z plane, `points_per_profile` per profile, one profile
+    per scanner per epoch at 100 Hz. Velodyne VLP-16: 16 channels over vertical_fov_deg, 360 deg, azimuth step
+    from `points_per_profile` per channel and rotation.
+    """
+
+    type: Literal["riegl_vq250", "vlp16"]
+    name: str
+    lever_arm_m: Vec3
+    boresight_deg: Vec3 = (0.0, 0.0, 0.0)               # R_bs = R(omega, phi, kappa) per conventions
+    points_per_profile: int = Field(3000, ge=8)         # VQ-250: per profile; VLP-16: per channel
+    range_noise_m: float = Field(0.005, ge=0)
+    angle_noise_deg: float = Field(0.001, ge=0)
+    max_range_m: float = Field(200.0, gt=0)
+    min_range_m: float = Field(1.5, ge=0)
+    channels: int = Field(16, ge=1)                     # VLP-16
+    vertical_fov_deg: tuple[float, float] = (-15.0, 15.0)
+
+
+def _default_scanners() -> tuple[ScannerConfig, ...]:
+    return ()
+
+
+class RieglPoseConfig(_Frozen):
+    """GNSS/IMU pose = truth + slowly growing systematic deviation + a jump + white noise.
+
+    Deviation per axis (e, n, u): start + (end - start) * (tau ** exponent), tau = time fraction 0..1;
+    at jump_time_s the deviation jumps by jump_m (east down, north/up up: the thesis's bump).
+    """
+
+    enabled: bool = True
+    deviation_start_m: Vec3 = (0.03, 0.02, 0.0)
+    deviation_end_m: Vec3 = (0.17, 0.03, 0.15)
+    deviation_exponent: Vec3 = (1.0, 1.0, 1.6)
+    jump_time_s: float = 8.5
+    jump_m: Vec3 = (-0.015, 0.015, 0.015)
+    orientation_drift_deg: Vec3 = (0.01, 0.01, 0.03)
+    noise_position_m: float = Field(0.003, ge=0)
+    noise_orientation_deg: float = Field(0.005, ge=0)
+
+
+class ArtificialPoseConfig(_Frozen):
+    """Thesis Eq. 5.21/5.22: Riegl pose + N(0, sigma) per epoch; position sigma multiplied for a share of epochs."""
+
+    sigma_position_m: float = Field(1.0, ge=0)
+    sigma_orientation_deg: float = Field(5.0, ge=0)
+    bad_epoch_share: float = Field(0.85, ge=0, le=1)
+    bad_sigma_position_m: float = Field(3.0, ge=0)
+
+
+class TrackerConfig(_Frozen):
+    """Laser tracker: 3-D position of a CCR on the platform (lever arm in the body frame)."""
+
+    enabled: bool = True
+    lever_arm_m: Vec3 = (0.2, 0.0, 1.35)
+    noise_m: float = Field(0.001, ge=0)
+
+
+class InitialPoseConfig(_Frozen):
+    """Start pose given to the estimators: truth at epoch 0 perturbed with Sigma_xx,0 (scaled), or given."""
+
+    mode: Literal["perturbed_truth", "truth", "given"] = "perturbed_truth"
+    sigma_scale: float = Field(1.0, ge=0)
+    position: Vec3 | None = None           # mode "given": project CRS
+    theta_deg: Vec3 | None = None
+
+
+class PosesConfig(_Frozen):
+    pose_information: Literal["none", "riegl", "artificial"] = "riegl"
+    riegl: RieglPoseConfig = RieglPoseConfig()
+    artificial: ArtificialPoseConfig = ArtificialPoseConfig()
+    tracker: TrackerConfig = TrackerConfig()
+    initial: InitialPoseConfig = InitialPoseConfig()
+
+
+class SimulationConfig(_Frozen):
+    frame: FrameConfig = FrameConfig()
+    world: WorldConfig
+    platform: PlatformConfig = PlatformConfig()
+    scanners: tuple[ScannerConfig, ...] = Field(min_length=1)
+    poses: PosesConfig = PosesConfig()
+    laz_scale_m: float = Field(1e-4, gt=0)
+
+
+class ScenarioConfig(_Frozen):
+    name: str
+    seed: int = Field(ge=0)
+    description: str = ""
+    simulation: SimulationConfig
+    estimation: EstimationConfig = EstimationConfig()
+
+
+def load_scenario(path: str | Path) -> ScenarioConfig:
+    """Read a scenario TOML file; errors are ConfigError naming the key and the file."""
+    data = read_toml(path)
+    if "simulation" not in data:
+        raise ConfigError("simulation: missing table [simulation] (is this a scenario file?)", path)
+    return parse_model(ScenarioConfig, data, path)
+
+
+def resolve_model_path(world: CityGMLWorld, scenario_path: str | Path) -> Path:
+    """`$GEOREF_FG_DATA/...` (default ../shared/data next to the project), absolute, or scenario-relative."""
+    import os
+
+    p = world.model_path
+    if p.startswith("$GEOREF_FG_DATA"):
+        default = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+        base = Path(os.environ.get("GEOREF_FG_DATA", str(default)))
+        return base / p[len("$GEOREF_FG_DATA"):].lstrip("/\\")
+    q = Path(p)
+    return q if q.is_absolute() else Path(scenario_path).resolve().parent / q

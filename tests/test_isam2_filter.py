@@ -1,0 +1,168 @@
+"""The iSAM2 filter: Kalman filter equivalence on a linear-Gaussian toy problem, batch equivalence, noise-free
+constant-velocity data, predicted covariance handed to the assigner, failures -> incomplete results."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from georef_fg.config import deg
+from georef_fg.estimators.graph import factors as fac
+from georef_fg.estimators.graph.builder import GraphBuilder
+from georef_fg.estimators.graph.keys import V, X
+from georef_fg.estimators.isam2_filter import ISAM2Filter
+from georef_fg.estimators.registry import get_estimator
+from test_graph_synthetic import constant_velocity_truth, make_config, make_ctx, make_scene
+
+
+def kalman_filter(scene, cfg, ctx):
+    """Plain linear KF on the Euler state [t, theta, v_t, v_theta] with pose observations (thesis LKF)."""
+    dt = scene.dt
+    F = np.eye(12)
+    F[0:6, 6:12] = dt * np.eye(6)
+    Q = fac.process_noise_covariance(cfg.process, dt)
+    P = fac.initial_covariance(cfg.initial)
+    x = np.r_[ctx.initial.pose.t, ctx.initial.pose.theta, ctx.initial.velocity_mps, ctx.initial.angular_velocity_radps]
+    H = np.hstack([np.eye(6), np.zeros((6, 6))])
+    xs, Ps, Ppred = [], [], []
+    for k, ep in enumerate(scene.epochs):
+        if k > 0:
+            x = F @ x
+            P = F @ P @ F.T + Q
+        Ppred.append(P[:6, :6].copy())
+        po = ep.pose_obs
+        Rm = np.diag([po.sigma_position_m ** 2] * 3 + [po.sigma_orientation_rad ** 2] * 3)
+        z = np.r_[po.t, po.theta]
+        S = H @ P @ H.T + Rm
+        K = P @ H.T @ np.linalg.inv(S)
+        x = x + K @ (z - H @ x)
+        IKH = np.eye(12) - K @ H
+        P = IKH @ P @ IKH.T + K @ Rm @ K.T          # Joseph form: symmetric, positive
+        xs.append(x[:6].copy())
+        Ps.append(P[:6, :6].copy())
+    return np.array(xs), np.array(Ps), np.array(Ppred)
+
+
+def toy_problem(K=25, seed=3):
+    truth = constant_velocity_truth(K, 0.1, theta0=(0.01, -0.005, 0.02), w=(0.002, 0.001, -0.003))
+    scene = make_scene(K=K, dt=0.1, planes=(), pose_obs_sigma=(0.05, deg(0.5)), seed=seed, truth=truth)
+    cfg = make_config(relinearize_threshold=1e-12, max_extra_updates=12, tolerance=1e-13)
+    ctx = make_ctx(scene, cfg, t0=scene.truth_t[0] + [0.1, -0.1, 0.05], theta0=scene.truth_theta[0] + 0.003)
+    return scene, cfg, ctx
+
+
+def test_registry_builds_isam2():
+    assert isinstance(get_estimator("isam2"), ISAM2Filter)
+
+
+def test_linear_gaussian_toy_equals_kalman_filter():
+    scene, cfg, ctx = toy_problem()
+    res = ISAM2Filter().run(scene.epochs, ctx)
+    xs, Ps, Ppred = kalman_filter(scene, cfg, ctx)
+    assert res.complete and res.epochs == len(scene.epochs)
+    np.testing.assert_allclose(res.positions, xs[:, :3], atol=1e-8)
+    np.testing.assert_allclose(res.euler_rad, xs[:, 3:], atol=1e-8)
+    np.testing.assert_allclose(res.covariances, Ps, rtol=1e-6, atol=1e-12)
+    # the assigner got the KF's predicted pose covariance (previous marginal propagated through F, plus Q)
+    got = np.array([c for _, c in scene.assigner.calls])
+    np.testing.assert_allclose(got, Ppred, rtol=1e-6, atol=1e-12)
+
+
+def test_isam2_final_estimate_equals_batch_optimisation():
+    scene = make_scene(K=15, sigma_points=0.02, pose_obs_sigma=(0.5, deg(2.0)))
+    # iSAM2 relinearises only variables whose delta exceeds the threshold: 0.01 leaves ~1e-5 m, 1e-4 ~2e-7 m
+    cfg = make_config(relinearize_threshold=1e-4)
+    ctx = make_ctx(scene, cfg, t0=scene.truth_t[0] + 0.2)
+    filt = ISAM2Filter()
+    res = filt.run(scene.epochs, ctx)
+    graph = filt.isam.getFactorsUnsafe()
+    init = filt.isam.getLinearizationPoint()
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    params.setMaxIterations(100)
+    batch = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+    sm = res.diagnostics["smoothed"]
+    assert sm.name == "isam2-smoothed" and sm.epochs == res.epochs
+    for k in range(len(scene.epochs)):
+        pb = batch.atPose3(X(k))
+        np.testing.assert_allclose(sm.positions[k], pb.translation(), atol=1e-6)
+    # last smoothed state = last filtered state
+    np.testing.assert_allclose(sm.positions[-1], res.positions[-1], atol=1e-6)
+    assert np.all(np.isfinite(sm.covariances))
+
+
+def test_noise_free_constant_velocity_returns_truth():
+    scene = make_scene(K=25, sigma_points=0.0)
+    cfg = make_config()
+    ctx = make_ctx(scene, cfg, t0=scene.truth_t[0] + [0.1, -0.05, 0.08], theta0=scene.truth_theta[0] + 0.003)
+    res = ISAM2Filter().run(scene.epochs, ctx)
+    err_t = np.abs(res.positions - scene.truth_t)
+    err_th = np.abs(res.euler_rad - scene.truth_theta)
+    assert np.max(err_t[-5:]) < 1e-6 and np.max(err_th[-5:]) < 1e-6
+    assert err_t[0].max() < 1e-2                 # points dominate even at the first epoch
+    assert np.all(res.iterations >= 1) and np.all(res.iterations <= 1 + cfg.graph.max_extra_updates)
+    assert np.all(res.n_points == 60) and np.all(res.n_planes == 5)
+
+
+def test_filtered_sigmas_consistent_with_noise():
+    """Monte-Carlo-free check: with point noise sigma the filtered covariance covers the errors (chi2 bound)."""
+    scene = make_scene(K=30, sigma_points=0.02, seed=11)
+    cfg = make_config()
+    ctx = make_ctx(scene, cfg)
+    res = ISAM2Filter().run(scene.epochs, ctx)
+    e = np.hstack([res.positions - scene.truth_t, res.euler_rad - scene.truth_theta])
+    nees = np.array([ei @ np.linalg.solve(C, ei) for ei, C in zip(e, res.covariances)])
+    # mean NEES of 30 correlated 6-dof errors: well inside [0.3, 3] x 6 for a consistent filter
+    assert 0.3 * 6 < nees.mean() < 3.0 * 6
+
+
+def test_failure_becomes_incomplete_result(monkeypatch):
+    scene = make_scene(K=6, planes=())            # no points, no pose information
+    cfg = make_config()
+    ctx = make_ctx(scene, cfg)
+    orig = GraphBuilder.motion_factor
+
+    def broken(self, k):
+        # epoch 3: X(3) only seen through points on one plane (3 of 6 dof) and not linked to X(2)
+        if k == 3:
+            pb = np.random.default_rng(0).normal(0, 3, (10, 3))
+            return fac.point_plane_factor(X(k), pb, np.tile([0.0, 0.0, 1.0], (10, 1)), np.zeros(10),
+                                          np.full(10, 0.1))
+        return orig(self, k)
+
+    monkeypatch.setattr(GraphBuilder, "motion_factor", broken)
+    res = ISAM2Filter().run(scene.epochs, ctx)
+    assert not res.complete and res.epochs == 3
+    msg = res.diagnostics["error"]
+    assert "epoch 3" in msg and "x3" in msg
+    # the failed update is inside the iSAM2, so it holds no smoothed solution any more
+    assert "smoothed" not in res.diagnostics
+    np.testing.assert_allclose(res.positions, scene.truth_t[:3], atol=1e-9)   # no data: pure prediction
+
+
+def test_progress_called_per_epoch():
+    scene = make_scene(K=4)
+    calls = []
+    ISAM2Filter().run(scene.epochs, make_ctx(scene, make_config()), progress=calls.append)
+    assert calls == [1, 1, 1, 1]
+
+
+def test_robust_kernel_downweights_offset_facade():
+    """One facade offset by 30 cm in the model: the Huber kernel per facade keeps the pose closer to the truth."""
+    from test_graph_synthetic import BOX_PLANES
+    from georef_fg.conventions import Plane
+
+    planes = BOX_PLANES + (("wall_x", Plane(np.array([1.0, 0.0, 0.0]), -8.0), "model"),)
+    scene = make_scene(K=10, sigma_points=0.01, seed=5, planes=planes)
+    # shift wall_e's plane in every assignment (the "model" is wrong, the points are right)
+    for key, asg in list(scene.assigner.table.items()):
+        off = asg.offsets.copy()
+        off[asg.plane_index == 0] += 0.3
+        scene.assigner.table[key] = type(asg)(asg.points_b, asg.normals, off, asg.sigma_m, asg.plane_index,
+                                              asg.plane_ids, asg.plane_kind)
+    errs = {}
+    for kernel in ("none", "huber"):
+        res = ISAM2Filter().run(scene.epochs, make_ctx(scene, make_config(robust_kernel=kernel)))
+        errs[kernel] = np.abs(res.positions[-1, 0] - scene.truth_t[-1, 0])
+    assert errs["huber"] < 0.5 * errs["none"]
