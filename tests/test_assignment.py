@@ -229,9 +229,9 @@ def test_gate_widens_with_pose_covariance_as_derived(model, rng, cov_diag):
 def test_dtm_gate_floor_and_widening(model, dtm, rng):
     xy = np.column_stack([rng.uniform(2.0, 8.0, 400), rng.uniform(-5.0, -2.0, 400)])
     noise = MeasurementNoise(sigma_ls_model_m=0.02, sigma_ls_dtm_m=0.05)
-    cfg = AssignmentConfig(**NO_MAD, dtm_gate_m=0.5)
+    cfg = AssignmentConfig(**NO_MAD, dtm_gate_m=0.5)   # sigma_LS_DTM is not part of the DTM gate
     for cov, gate in [(np.zeros((6, 6)), 0.5),                                        # floor: 3*0.05 < 0.5
-                      (np.diag([0.3**2] * 3 + [0.0] * 3), 3 * np.hypot(0.3, 0.05)),  # k*sigma
+                      (np.diag([0.3**2] * 3 + [0.0] * 3), 3 * 0.3),                  # k*sigma_pose
                       (np.diag([1.0] * 3 + [0.0] * 3), 1.0)]:                        # max_gate_m
         z = np.where(np.arange(400) % 2 == 0, gate - 0.01, gate + 0.01)
         pb = to_body(POSE0, np.column_stack([xy, z]))
@@ -367,3 +367,37 @@ def test_group_median_and_robust_inliers_against_numpy(rng):
         np.testing.assert_array_equal(keep[g == k], np.abs(xk - m) <= 2.5 * 1.4826 * mad)
     # the floor protects an exact (noise-free) plane
     assert robust_inliers(np.full(10, 0.3) + 1e-12 * np.arange(10), np.zeros(10, int), 1, 3.0).all()
+
+
+def test_attitude_error_does_not_cut_the_far_patch_of_a_wall(rng):
+    """A 60 m wall seen at ~5 m and ~50 m; the prediction's yaw is off by its own sigma (0.2 deg): the far
+    patch's distances shift by ~50 m * 0.0035 = 17 cm. Both patches stay, clutter 40 cm off the near patch
+    is still removed by the MAD test."""
+    long_model = build_model(box_facades(x1=60.0))
+    true = Pose(np.array([5.0, -5.0, 1.5]), np.zeros(3))
+    near = np.column_stack([rng.uniform(3, 8, 100), rng.normal(0, 0.005, 100), rng.uniform(2, 8, 100)])
+    far = np.column_stack([rng.uniform(50, 55, 40), rng.normal(0, 0.005, 40), rng.uniform(2, 8, 40)])
+    clutter = np.column_stack([rng.uniform(3, 8, 5), np.full(5, -0.4), rng.uniform(2, 8, 5)])
+    pb = to_body(true, np.vstack([near, far, clutter]))
+    sk = np.radians(0.2)
+    pred = Pose(true.t, np.array([0.0, 0.0, sk]))
+    cov = np.diag([0.005**2] * 3 + [np.radians(0.01) ** 2] * 2 + [sk**2])
+    asg = assigner(long_model, None).assign(pb, pred, cov)
+    lab = labels_of(asg, pb)
+    assert (lab[:140] == "b_w0").mean() > 0.98
+    assert np.all(lab[140:] == "")
+    # the far patch really is offset beyond the plain MAD band
+    s = -(pred.transform(pb)[:, 1])
+    assert abs(np.median(s[100:140]) - np.median(s[:100])) > 0.1
+
+
+def test_model_without_facades_assigns_ground_only_and_from_config(dtm, rng):
+    from georef_fg.config import EstimationConfig
+    from georef_fg.objectspace.building import BuildingModel
+
+    g = np.column_stack([rng.uniform(2.0, 8.0, 200), rng.uniform(-5.0, -2.0, 200), rng.normal(0.0, 0.01, 200)])
+    pb = to_body(POSE, g)
+    a = PlaneAssigner.from_config(BuildingModel([]), dtm, EstimationConfig())
+    asg = a.assign(pb, POSE, SMALL_COV)
+    assert asg.n_points > 190 and set(asg.plane_kind) == {"dtm"}
+    assert np.all(asg.sigma_m == EstimationConfig().measurement.sigma_ls_dtm_m)

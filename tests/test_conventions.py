@@ -144,3 +144,15 @@ def test_plane_normalised_and_distance():
     assert rms == pytest.approx(0.0, abs=1e-12) and abs(fitted.n[2]) == pytest.approx(1.0)
     with pytest.raises(ValueError):
         Plane(np.zeros(3), 1.0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(thetas, st.tuples(small, small, small).map(np.array))
+def test_euler_change_in_gtsam_tangent(th, d):
+    """gtsam retracts on the right (R Exp(w_b)): a small Euler change d is w_b = R^T E d in the Rot3 tangent."""
+    import gtsam
+
+    R0 = gtsam.Rot3(orthonormalize(euler_to_matrix(th)))
+    R1 = gtsam.Rot3(orthonormalize(euler_to_matrix(th + d)))
+    w_b = euler_to_matrix(th).T @ world_angular_rate_matrix(th) @ d
+    assert np.allclose(R0.localCoordinates(R1), w_b, atol=1e-11)

@@ -145,6 +145,10 @@ def test_geotiff_pixel_is_point(tmp_path):
     pa, pp = tmp_path / "area.tif", tmp_path / "point.tif"
     _write_tif(pa, z, 99.5, 201.5, 1.0, tags={"AREA_OR_POINT": "Area"})
     _write_tif(pp, z, 99.5, 201.5, 1.0, tags={"AREA_OR_POINT": "Point"})
+    Image = pytest.importorskip("PIL.Image", reason="Pillow (a matplotlib dependency) reads the raw TIFF tags")
+    # the raw files differ: PixelIsArea ties the pixel corner, PixelIsPoint the pixel centre (GTRasterTypeGeoKey)
+    ta, tp = Image.open(pa).tag_v2, Image.open(pp).tag_v2
+    assert ta[33922][3:5] == (99.5, 201.5) and tp[33922][3:5] == (100.0, 201.0)
     a, b = describe_dtm(pa), describe_dtm(pp)
     assert a["bounds"] == b["bounds"] == [100.0, 200.0, 0.0, 102.0, 201.0, 5.0]
     assert b["area_or_point"] == "Point"
@@ -180,6 +184,83 @@ def test_crs_mismatch_between_dtm_and_frame(tmp_path):
         read_dtm(p, frame=make_local_frame("EPSG:25832+7837", [1, 1, 0]))
 
 
+def _project_dtm(rng, nx=60, ny=40, res=1.0):
+    """A rough synthetic project-CRS grid read through a UTM frame (nodes not a regular world grid)."""
+    frame = make_local_frame("EPSG:25832+7837", [327530.0, 5727520.0, 20.0])
+    from georef_fg.io.dtm import _Grid, _grid_to_world
+
+    H = 20.0 + 0.05 * np.arange(nx)[None, :] + rng.normal(0, 0.2, (ny, nx))
+    H[5, 7] = np.nan
+    return _grid_to_world(_Grid(327500.0, 5727500.0, res, H, None, "test"), frame, "test"), H
+
+
+def test_project_grid_dtm_geometry(rng):
+    dtm, H = _project_dtm(rng)
+    # node (r, c) of the file is nodes[r, c]; heights exact there
+    W = dtm.frame.to_local(np.array([[327500.0 + 11, 5727500.0 + 9, H[9, 11]]]))
+    assert np.allclose(dtm.nodes[9, 11], W[0], atol=1e-9)
+    assert dtm.height(W[:, :2])[0] == pytest.approx(W[0, 2], abs=1e-9)
+    assert dtm.cell_id(W[:, :2] + [0.3, 0.2])[0] in (9 * 59 + 11, 9 * 59 + 10, 8 * 59 + 11)
+    # the grid is rotated by the meridian convergence against the world axes
+    step = dtm.nodes[0, 1, :2] - dtm.nodes[0, 0, :2]
+    from georef_fg.crs import heading_convergence_rad
+
+    # grid azimuth = true azimuth - gamma: grid east points at ENU angle -gamma (kappa_grid = kappa_true + gamma)
+    assert np.arctan2(step[1], step[0]) == pytest.approx(-heading_convergence_rad(dtm.frame), abs=1e-5)
+    # cells: planes of the exact world nodes, independent fit
+    ids = np.array([0, 100, 1000, 2000])
+    n, d = dtm.cell_planes(ids)
+    for i, cid in enumerate(ids):
+        plane, _ = Plane.fit(dtm.cell_corners([cid])[0])
+        s = np.sign(plane.n[2])
+        assert np.allclose(n[i], s * plane.n, atol=1e-9) and d[i] == pytest.approx(s * plane.d, abs=1e-9)
+    # nodata: cells around node (5, 7) are -1, height NaN
+    near = dtm.nodes[5, 7, :2] + [0.1, 0.1]
+    assert dtm.cell_id(near[None])[0] == -1 and np.isnan(dtm.height(near[None])[0])
+    # outside
+    far = dtm.nodes[0, 0, :2] - [0.5, 0.5]
+    assert dtm.cell_id(far[None])[0] == -1
+    v, t = dtm.mesh()
+    assert np.all(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])[:, 2] > 0)
+
+
+def test_project_grid_patch_consistency(rng):
+    """height() is the bilinear patch through the 4 world nodes: a point built from (u, v) comes back."""
+    dtm, _ = _project_dtm(rng)
+    ids = rng.integers(0, dtm.n_cells, 300)
+    ids = ids[np.isfinite(dtm.cell_planes(ids)[1])]
+    C = dtm.cell_corners(ids)  # (r,c), (r,c+1), (r+1,c+1), (r+1,c)
+    u, v = rng.uniform(0.01, 0.99, (2, len(ids)))
+    P = ((1 - u) * (1 - v))[:, None] * C[:, 0] + (u * (1 - v))[:, None] * C[:, 1] \
+        + (u * v)[:, None] * C[:, 2] + ((1 - u) * v)[:, None] * C[:, 3]
+    assert np.allclose(dtm.height(P[:, :2]), P[:, 2], atol=1e-9)
+    assert np.array_equal(dtm.cell_id(P[:, :2]), ids)
+
+
+def test_project_grid_gradient_vs_numerical(rng):
+    dtm, _ = _project_dtm(rng)
+    ids = rng.integers(0, dtm.n_cells, 50)
+    C = dtm.cell_corners(ids)
+    P = C.mean(axis=1)[:, :2]
+    ok = np.isfinite(dtm.height(P))
+    P = P[ok]
+    h = 1e-5
+    gx = (dtm.height(P + [h, 0]) - dtm.height(P - [h, 0])) / (2 * h)
+    gy = (dtm.height(P + [0, h]) - dtm.height(P - [0, h])) / (2 * h)
+    assert np.allclose(dtm.height_gradient(P), np.column_stack([gx, gy]), atol=1e-6)
+
+
+def test_project_grid_geotiff_round_trip_is_exact(tmp_path, rng):
+    dtm, H = _project_dtm(rng)
+    p = write_geotiff(dtm, tmp_path / "p.tif")
+    info = describe_dtm(p)
+    assert info["shape"] == [40, 60] and info["bounds"][:2] == [327500.0, 5727500.0]
+    assert info["nodata_cells"] == 1
+    back = read_dtm(p, frame=dtm.frame)
+    assert np.allclose(back.heights, dtm.heights, atol=1e-5, equal_nan=True)  # float32 file values
+    assert np.allclose(back.nodes[..., :2], dtm.nodes[..., :2], atol=1e-9)
+
+
 # --- XYZ and Trixi ---------------------------------------------------------------------------------------
 def _xyz_text(nx=4, ny=3, res=1.0, x0=357000.0, y0=5646000.0):
     lines = []
@@ -193,6 +274,9 @@ def _xyz_text(nx=4, ny=3, res=1.0, x0=357000.0, y0=5646000.0):
 def test_xyz_and_gz(tmp_path):
     p = tmp_path / "dgm1.xyz"
     p.write_text(_xyz_text())
+    h = tmp_path / "header.xyz"
+    h.write_text("X Y Z\n" + _xyz_text().replace(" ", ";"))
+    assert describe_dtm(h)["shape"] == [3, 4]
     q = tmp_path / "dgm1.xyz.gz"
     with gzip.open(q, "wt") as fh:
         fh.write(_xyz_text())
@@ -225,6 +309,7 @@ def test_trixi_layout(tmp_path):
 
 
 # --- real files ------------------------------------------------------------------------------------------
+@pytest.mark.data
 def test_slovenian_geotiff(data_dir):
     p = data_dir / "dtm" / "slovenia_TM1_564_146_dtm1m.tif"
     info = describe_dtm(p)
@@ -236,25 +321,31 @@ def test_slovenian_geotiff(data_dir):
 
 
 @pytest.mark.slow
+@pytest.mark.data
 def test_slovenian_geotiff_to_world(data_dir):
+    """Every file node is converted exactly (no resampling): the DTM reproduces the file height at every node,
+    including the tile corners, and the bilinear file surface between nodes to < 1 mm."""
     import rasterio
 
     p = data_dir / "dtm" / "slovenia_TM1_564_146_dtm1m.tif"
     dtm = read_dtm(p)
     assert dtm.frame.to_dict() == {"crs": "EPSG:3794", "origin": [564500.0, 146500.0, 255.0]}
+    assert dtm.shape == (1000, 1000) and not dtm.is_regular_world_grid
     with rasterio.open(p) as ds:
         z = ds.read(1).astype(float)
-    # a file node on a world node (the origin) is exact; others are bilinear resamplings
-    W = dtm.frame.to_local(np.array([[564500.0, 146500.0, z[499, 500]]]))
-    assert dtm.height(W[:, :2])[0] == pytest.approx(W[0, 2], abs=1e-6)
     rng = np.random.default_rng(1)
     r, c = rng.integers(0, 1000, 5000), rng.integers(0, 1000, 5000)
+    r[:4], c[:4] = [0, 0, 999, 999], [0, 999, 0, 999]  # the corners
     W = dtm.frame.to_local(np.column_stack([564000.0 + c, 146999.0 - r, z[r, c]]))
-    e = W[:, 2] - dtm.height(W[:, :2])
-    e = e[np.isfinite(e)]
-    assert len(e) > 4900 and np.sqrt(np.mean(e ** 2)) < 0.05
+    assert np.max(np.abs(dtm.height(W[:, :2]) - W[:, 2])) < 1e-6
+    file_grid = DTM(564000.0, 146000.0, 1.0, z[::-1])  # the file's own bilinear surface, project CRS
+    Q = np.column_stack([rng.uniform(564000, 564999, 5000), rng.uniform(146000, 146999, 5000)])
+    W = dtm.frame.to_local(np.column_stack([Q, file_grid.height(Q)]))
+    assert np.max(np.abs(dtm.height(W[:, :2]) - W[:, 2])) < 1e-3
+    assert np.all(dtm.cell_id(W[:, :2]) >= 0)
 
 
+@pytest.mark.data
 def test_nrw_trixi_file(data_dir):
     p = data_dir / "dtm" / "nrw_dgm1_32_357_5646_decimated20m_trixi.txt"
     info = describe_dtm(p, crs="EPSG:25832")
@@ -281,6 +372,7 @@ def _assert_one_line_error(res, path):
     assert "Traceback" not in res.stderr
 
 
+@pytest.mark.slow
 def test_cli_geotiff_without_crs(tmp_path):
     p = tmp_path / "nocrs.tif"
     _write_tif(p, np.zeros((3, 3)), 0.0, 3.0, 1.0, crs=None)
@@ -303,8 +395,28 @@ def test_cli_unknown_crs(tmp_path):
     _assert_one_line_error(_inspect(p, "--crs", "urn:adv:crs:NOPE"), p)
 
 
+@pytest.mark.data
 def test_cli_slovenian(data_dir):
     res = _inspect(data_dir / "dtm" / "slovenia_TM1_564_146_dtm1m.tif")
     assert res.returncode == 0, res.stderr
     info = json.loads(res.stdout)
     assert info["kind"] == "dtm" and info["shape"] == [1000, 1000] and info["crs"] == "EPSG:3794"
+
+
+@pytest.mark.slow
+def test_bad_text_dtms(tmp_path):
+    nan = tmp_path / "nan.xyz"
+    nan.write_text("0 0 1\nnan 0 1\n0 1 1\n1 1 1\n")
+    with pytest.raises(ModelFileError, match="NaN"):
+        describe_dtm(nan)
+    empty = tmp_path / "empty.xyz"
+    empty.write_text("")
+    with pytest.raises(ModelFileError, match="empty"):
+        describe_dtm(empty)
+    trixi = tmp_path / "t.txt"
+    trixi.write_text("# Number of x values\n3\n# Number of y values\n2\n# x values\n0\n1\n2\n# y values\n0\n1\n"
+                     "# z values\n1\n2\n3\n")
+    with pytest.raises(ModelFileError, match="expected 3 x, 2 y and 6 z"):
+        describe_dtm(trixi)
+    for p in (nan, empty, trixi):
+        _assert_one_line_error(_inspect(p), p)

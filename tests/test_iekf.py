@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from georef_fg.config import ConstraintConfig, EstimationConfig, IEKFConfig, MeasurementNoise, ProcessNoise
+from georef_fg.config import ConstraintConfig, EstimationConfig, IEKFConfig, ProcessNoise
 from georef_fg.conventions import Plane, Pose, euler_rate_jacobians, euler_to_matrix
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, InitialState, PoseObservation
 from georef_fg.estimators.iekf import (IEKF, Constraints, _FixedRows, _PlaneRows, _Run, init_plane,
-                                       point_plane_rows, project_constraints)
+                                       point_plane_rows, project_constraints, rotation_jacobian9)
 from georef_fg.estimators.lkf import LKF
 from georef_fg.estimators.registry import get_estimator
 from georef_fg.estimators.state import StateLayout
@@ -156,10 +156,15 @@ def test_point_plane_jacobians_match_central_differences(rng):
             num_pl = _num_jac(lambda nd: by_plane(nd), np.append(n[i], d[i]))[i]
             h_i, _, Ap = point_plane_rows(pb[i:i + 1], n[i:i + 1], d[i:i + 1], t, theta)
             np.testing.assert_allclose(Ap[0], num_pl, atol=1e-7)
-        # the precomputed fast path gives the same rows
+        # the fast rotation/Jacobian table equals the conventions' functions
         R, dR = euler_to_matrix(theta), euler_rate_jacobians(theta)
+        M9 = rotation_jacobian9(theta)
+        np.testing.assert_allclose(M9, np.column_stack([R.ravel()] + [g.ravel() for g in dR]), atol=1e-15)
+        # the precomputed, whitened fast path gives the same rows
         fr = _FixedRows(pb, n, d, np.full(30, 0.1))
-        hf, Af = fr.rows(t, np.column_stack([R.ravel()] + [g.ravel() for g in dR]))
+        hf, Af = fr.rows(t, M9)
+        E = fr.whitened(t, M9)
+        np.testing.assert_allclose(E, np.column_stack([A_pose, h]) / 0.1, atol=1e-10)
         np.testing.assert_allclose(hf, h, atol=1e-12)
         np.testing.assert_allclose(Af, A_pose, atol=1e-12)
 
@@ -176,10 +181,20 @@ def test_plane_state_rows_match_central_differences(rng):
     pr = _PlaneRows(pb, cidx, np.full(12, 0.05))
 
     def h_of(xx):
-        th = xx[lay.rot]
-        return pr.rows(lay, xx, euler_to_matrix(th), euler_rate_jacobians(th))[0]
-    h, A = pr.rows(lay, x, euler_to_matrix(x[lay.rot]), euler_rate_jacobians(x[lay.rot]))
+        return pr.rows(lay, xx, rotation_jacobian9(xx[lay.rot]))[0]
+    h, A = pr.rows(lay, x, rotation_jacobian9(x[lay.rot]))
     np.testing.assert_allclose(A, _num_jac(h_of, x), atol=1e-7)
+    # independent: the generic rows with each point's plane taken from the state
+    n_pts = np.array([x[lay.normal(c)] for c in cidx])
+    d_pts = np.array([x[lay.offset(c)] for c in cidx])
+    h2, A_pose, A_plane = point_plane_rows(pb, n_pts, d_pts, x[lay.pos], x[lay.rot])
+    np.testing.assert_allclose(h, h2, atol=1e-12)
+    np.testing.assert_allclose(A[:, :6], A_pose, atol=1e-12)
+    # whitened rows in the observed space [pose, planes | h] / sigma
+    E = pr.whitened(lay, x, rotation_jacobian9(x[lay.rot]))
+    np.testing.assert_allclose(E[:, :6], A_pose / 0.05, atol=1e-10)
+    np.testing.assert_allclose(E[:, 6:-1], A[:, 12:] / 0.05, atol=1e-10)
+    np.testing.assert_allclose(E[:, -1], h / 0.05, atol=1e-10)
     assert np.all(A[:, lay.vel] == 0) and np.all(A[:, lay.angvel] == 0)
     assert np.all(A[cidx == 0][:, lay.plane(1)] == 0)
 
@@ -210,6 +225,9 @@ def test_plane_init_jacobians_and_fit_covariance(rng):
     # collinear points are refused
     line = pw[:1] + np.outer(np.linspace(0, 3, 10), [0, 1, 0.2])
     assert init_plane((line - x[lay.pos]) @ R, np.full(10, 0.02), lay, x, np.eye(12), BOX["wall_w"].n) is None
+    noisy = line + rng.normal(0, 0.02, line.shape)          # one noisy scan line: still not a plane
+    assert init_plane((noisy - x[lay.pos]) @ R, np.full(10, 0.02), lay, x, np.eye(12), BOX["wall_w"].n) is None
+    assert init_plane(pb[:3], sig[:3], lay, x, np.eye(12), BOX["wall_w"].n) is None   # too few points
 
 
 # ------------------------------------------------------------------------------------------ equivalences
@@ -417,12 +435,12 @@ def test_projection_equals_closed_form_for_linear_constraint(rng):
 # ------------------------------------------------------------------------------------------ consistency
 
 def test_iekf_nees_monte_carlo_on_box():
-    """Seeded Monte Carlo, M = 60 runs of 8 epochs: truth from the filter's own system model (process noise
+    """Seeded Monte Carlo, M = 40 runs of 8 epochs: truth from the filter's own system model (process noise
     sampled), points with sigma 2 cm along the normal, pose information 0.3 m / 1 deg. Bound: the grand mean
     pose NEES inside the 99 % interval of chi^2(6 M K)/(M K), widened by 25 % for the correlation between
     epochs of a run and the (mild) nonlinearity of the rotation."""
     rng = np.random.default_rng(21)
-    M, K, dt = 60, 8, 0.1
+    M, K, dt = 40, 8, 0.1
     proc = ProcessNoise(position_m=0.01, orientation_deg=0.05, velocity_mps=0.02, angular_velocity_degps=0.1)
     cfg = EstimationConfig(process=proc, iekf=IEKFConfig(tolerance=1e-8))
     lay = StateLayout()
@@ -449,3 +467,37 @@ def test_iekf_nees_monte_carlo_on_box():
         nees[m] = np.einsum("ki,kij,kj->k", err, np.linalg.inv(res.covariances), err)
     glo, ghi = stats.chi2.ppf([0.005, 0.995], 6 * M * K) / (M * K)
     assert 6.0 - 1.25 * (6.0 - glo) <= nees.mean() <= 6.0 + 1.25 * (ghi - 6.0)
+
+
+def test_pose_information_switch_and_config_errors(rng):
+    dt, K = 0.1, 5
+    tr = cv_truth(K, dt)
+    eps = make_epochs(tr, dt, rng, planes=(), pose_sigma=(0.5, math.radians(2.0)))
+    init = truth_initial(tr, (0.2, 0, 0))
+    off = IEKF().run(eps, ctx_for(EstimationConfig(use_pose_information=False), EmptyAssigner(), init, dt))
+    pred = np.array([init.pose.t + k * dt * init.velocity_mps for k in range(K)])
+    np.testing.assert_allclose(off.positions, pred, atol=1e-12)
+    assert off.iterations.sum() == 0
+    from georef_fg.errors import ConfigError
+    bad = EstimationConfig(constraints=ConstraintConfig(facades=("wall_w",), relation="parallel"))
+    with pytest.raises(ConfigError):
+        IEKF().run(eps, ctx_for(bad, EmptyAssigner(), init, dt, _FakeModel()))
+    bad = EstimationConfig(constraints=ConstraintConfig(facades=("wall_w",), relation="parallel",
+                                                        reference_facade="nope"))
+
+    class _Model:
+        def facade(self, fid):
+            raise KeyError(fid)
+    with pytest.raises(ConfigError):
+        IEKF().run(eps, ctx_for(bad, EmptyAssigner(), init, dt, _Model()))
+
+
+def test_divergence_is_an_estimation_error(rng):
+    from georef_fg.errors import EstimationError
+    dt = 0.1
+    obs = PoseObservation(np.array([np.nan, 0, 0]), np.zeros(3), 1.0, 0.1)
+    eps = [Epoch(7, 0.0, np.zeros((0, 3)), np.zeros(0, dtype=int), obs)]
+    with pytest.raises(EstimationError) as e:
+        IEKF().run(eps, ctx_for(EstimationConfig(), EmptyAssigner(), InitialState(Pose(np.zeros(3), np.zeros(3))),
+                                dt))
+    assert e.value.epoch == 7

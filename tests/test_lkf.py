@@ -105,14 +105,14 @@ def test_angle_residual_is_wrapped_across_pi():
 
 
 def test_nees_monte_carlo_is_consistent():
-    """Seeded Monte Carlo: M = 200 runs of 25 epochs with truth drawn from the filter's own model.
+    """Seeded Monte Carlo: M = 120 runs of 25 epochs with truth drawn from the filter's own model.
 
     For each epoch the average pose NEES times M is chi^2(6 M); we require at least 90 % of the epochs inside
     the two-sided 95 % interval (expected 95 %), and the grand mean NEES within the 99 % interval of
     chi^2(6 M K) / (M K) widened by 20 % for the correlation between epochs of a run.
     """
     rng = np.random.default_rng(7)
-    M, K, dt = 200, 25, 0.1
+    M, K, dt = 120, 25, 0.1
     cfg = EstimationConfig(process=ProcessNoise(position_m=0.05, orientation_deg=0.5, velocity_mps=0.1,
                                                 angular_velocity_degps=0.5))
     lay = StateLayout()

@@ -103,6 +103,8 @@ def test_truncated_laz(tmp_path, rng):
         read_scan(q)
 
 
+@pytest.mark.slow
+@pytest.mark.data
 def test_autzen_feet_converted(data_dir):
     import laspy
 
@@ -128,6 +130,8 @@ def _inspect(path, *extra):
                           timeout=120, env={"PROJ_NETWORK": "OFF", "PATH": "/usr/bin:/bin"})
 
 
+@pytest.mark.slow
+@pytest.mark.data
 def test_cli_autzen(data_dir):
     res = _inspect(data_dir / "pointcloud" / "autzen_trim.laz")
     assert res.returncode == 0, res.stderr
@@ -142,3 +146,31 @@ def test_cli_broken_scan(tmp_path):
     assert res.returncode == 1
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {p}: ") and "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("epsg, factor", [(25832, 1.0), (2994, 0.3048)])
+def test_las12_geotiff_keys_crs_and_units(tmp_path, rng, epsg, factor):
+    """LAS 1.2 carries the CRS as GeoTIFF keys (laspy writes ProjectedCSTypeGeoKey); a feet CRS is converted."""
+    import laspy
+
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.add_crs(pyproj.CRS.from_epsg(epsg))
+    header.scales = np.array([0.001] * 3)
+    header.offsets = np.array([1000.0, 2000.0, 0.0])
+    las = laspy.LasData(header)
+    P = rng.uniform(0, 100, (20, 3)) + [1000.0, 2000.0, 0.0]
+    las.x, las.y, las.z = P.T
+    las.gps_time = np.arange(20.0)
+    p = tmp_path / f"k{epsg}.las"
+    las.write(str(p))
+    assert not any("Wkt" in type(v).__name__ for v in laspy.read(str(p)).header.vlrs)
+    s = read_scan(p, require_gps_time=True)
+    assert s.unit_factor == pytest.approx(factor)
+    assert np.allclose(s.points, P * factor, atol=1e-3 * factor)
+    assert s.crs.axis_info[0].unit_name == "metre"
+    if factor == 1.0:
+        assert s.crs.to_epsg() == epsg
+    else:  # same place in both unit systems
+        a = pyproj.Transformer.from_crs(epsg, 4326, always_xy=True).transform(P[0, 0], P[0, 1])
+        b = pyproj.Transformer.from_crs(s.crs, 4326, always_xy=True).transform(*s.points[0, :2])
+        assert np.allclose(a, b, atol=1e-8)

@@ -1,10 +1,12 @@
 """Benchmark of voxel subsampling and PlaneAssigner on a synthetic courtyard epoch (no simulator needed).
 
-A ring of 12 box buildings (48 walls) around a 40 m x 30 m courtyard, a flat 1 m DTM, parked "cars" that the
-model lacks; a VLP-16-like scan (16 lines, +-15 deg, 0.2 deg azimuth steps -> 28 800 rays) from a UAV 8 m
-above the courtyard, tilted 30 deg down, ray-cast with open3d, 2 cm range noise. Prints a table and writes JSON (--json).
+A ring of 12 box buildings (48 walls) around an 82 m x 30 m courtyard, a flat 1 m DTM, parked "cars" that
+the model lacks; a VLP-16-like scan (16 lines, +-15 deg, 0.2 deg azimuth steps -> 28 800 rays) from a UAV
+8 m above the courtyard, tilted 30 deg down, ray-cast with open3d, 2 cm range noise; voxel-subsampled
+(25 cm) and, like Table 5.1's ~5000 subsampled points, cut to --points at random (seeded).
+Prints a table and writes JSON (--json).
 
-    .venv/bin/python tools/bench_assignment.py [--repeat 50] [--json out.json]
+    .venv/bin/python tools/bench_assignment.py [--repeat 50] [--points 5000] [--json out.json]
 """
 from __future__ import annotations
 
@@ -78,6 +80,7 @@ def scan(model, dtm, clutter, pose, rng):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=50)
+    ap.add_argument("--points", type=int, default=5000, help="subsampled points per epoch (0: all)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     rng = np.random.default_rng(42)
@@ -96,10 +99,12 @@ def main() -> None:
         return 1e3 * float(np.median(ts)), 1e3 * float(np.percentile(ts, 90))
 
     idx = voxel_subsample(raw, 0.25)
+    if 0 < args.points < len(idx):
+        idx = np.sort(rng.choice(idx, args.points, replace=False))
     pts = raw[idx]
     pw = pose.transform(pts)
     res = {
-        "raw_points": int(len(raw)), "subsampled_points": int(len(pts)),
+        "raw_points": int(len(raw)), "voxels": int(len(voxel_subsample(raw, 0.25))), "points": int(len(pts)),
         "subsample_ms": timed(lambda: voxel_subsample(raw, 0.25)),
         "closest_facade_ms": timed(lambda: model.closest_facade(pw, kinds=("wall",))),
         "assign_ms": timed(lambda: asg.assign(pts, pose, cov)),
@@ -109,7 +114,7 @@ def main() -> None:
     res["assigned_planes"] = a.n_planes
     res["assigned_model_planes"] = sum(k == "model" for k in a.plane_kind)
     res["stats"] = asg.last_stats.__dict__
-    print(f"raw points {res['raw_points']}, subsampled {res['subsampled_points']}, assigned {a.n_points} "
+    print(f"raw points {res['raw_points']}, voxels {res['voxels']}, used {res['points']}, assigned {a.n_points} "
           f"to {a.n_planes} planes ({res['assigned_model_planes']} facades)")
     for k in ("subsample_ms", "closest_facade_ms", "assign_ms"):
         print(f"{k:20s} median {res[k][0]:7.2f} ms   p90 {res[k][1]:7.2f} ms")

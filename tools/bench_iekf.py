@@ -85,11 +85,12 @@ def main() -> None:
     duration = a.epochs * dt
     for est in (LKF(), IEKF()):
         ctx = EstimationContext(cfg, Precomputed(asg), init, dt)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = est.run(eps, ctx)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         print(f"{est.name}: {a.epochs} epochs, {a.points} pts/epoch: {wall:.3f} s wall, "
-              f"{1e3 * wall / a.epochs:.3f} ms/epoch, realtime factor {duration / wall:.1f}, "
+              f"{cpu:.3f} s cpu, {1e3 * wall / a.epochs:.3f} ms/epoch, realtime factor {duration / wall:.1f} "
+              f"(cpu: {duration / cpu:.1f}), "
               f"mean iterations {res.iterations.mean():.2f}, "
               f"final |dt| {np.linalg.norm(res.positions[-1] - (init.pose.t + (a.epochs - 1) * dt * init.velocity_mps)):.4f} m")
         if a.constraint and est.name == "iekf":

@@ -30,18 +30,20 @@ from typing import Sequence
 import numpy as np
 
 from georef_fg.config import EstimationConfig
-from georef_fg.conventions import FloatArray, Pose, euler_rate_jacobians, euler_to_matrix, wrap_angle
+from georef_fg.conventions import FloatArray, Pose, euler_rate_jacobians, euler_to_matrix
 from georef_fg.errors import ConfigError, EstimationError
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult, ProgressCallback
 from georef_fg.estimators.state import (KINEMATIC_DIM, PLANE_DIM, StateLayout, SystemModel, effective_dt, grow,
-                                        initial_covariance, initial_state)
+                                        initial_covariance, initial_state, wrap_fast)
 
 log = logging.getLogger(__name__)
 
 #: a constraint plane is initialised only from >= this many points ...
 MIN_PLANE_INIT_POINTS = 4
-#: ... whose RMS spread along the second principal axis is at least this many point sigmas (not collinear)
-MIN_PLANE_INIT_SPREAD_SIGMA = 3.0
+#: ... whose RMS spread along the second principal axis is at least this (m) ...
+MIN_PLANE_INIT_SPREAD_M = 0.05
+#: ... and this many times their RMS distance from the fitted plane (else: one scan line, not a plane)
+MIN_PLANE_INIT_ASPECT = 3.0
 #: iterations and tolerance of the nonlinear constraint projection
 _PROJ_MAX_ITER = 20
 _PROJ_TOL = 1e-13
@@ -91,9 +93,8 @@ def rotation_jacobian9(theta: FloatArray) -> FloatArray:
     ])
 
 
-def _split9(M9: FloatArray) -> tuple[FloatArray, tuple[FloatArray, FloatArray, FloatArray]]:
-    """R and (dR/domega, dR/dphi, dR/dkappa) as (3, 3) matrices from M9."""
-    return (M9[:, 0].reshape(3, 3), (M9[:, 1].reshape(3, 3), M9[:, 2].reshape(3, 3), M9[:, 3].reshape(3, 3)))
+_I9N = np.repeat(np.arange(3), 3)
+_I9P = np.tile(np.arange(3), 3)
 
 
 class _FixedRows:
@@ -109,7 +110,7 @@ class _FixedRows:
     def __init__(self, points_b: FloatArray, normals: FloatArray, offsets: FloatArray, sigma: FloatArray):
         self.sw = 1.0 / sigma
         nw = normals * self.sw[:, None]
-        self.np9w = (nw[:, :, None] * points_b[:, None, :]).reshape(-1, 9)
+        self.np9w = nw[:, _I9N] * points_b[:, _I9P]          # (N, 9): n_a p_b, row-major over (a, b)
         self.offw = offsets * self.sw
         self.n = int(points_b.shape[0])
         self.E = np.empty((self.n, 7))
@@ -133,40 +134,73 @@ class _FixedRows:
         self.n = int(self.sw.shape[0])
 
 
-class _PlaneRows:
-    """Point rows on constraint-plane states: state plane index per point, Jacobian on pose and plane."""
+_OBS_INDEX: dict[int, np.ndarray] = {}
 
-    __slots__ = ("points_b", "cidx", "sw", "n")
+
+def _observed_index(dim: int) -> np.ndarray:
+    """State indices of the components that observations touch: pose (0:6) and the planes (12:dim)."""
+    idx = _OBS_INDEX.get(dim)
+    if idx is None:
+        idx = _OBS_INDEX[dim] = np.concatenate([np.arange(6), np.arange(KINEMATIC_DIM, dim)])
+    return idx
+
+
+class _PlaneRows:
+    """Point rows on constraint-plane states (state plane index per point), Jacobian on pose and plane.
+
+    Rows are built directly in the observed-component space o = [pose (6), plane 0 (4), plane 1 (4), ...]:
+    E = [A_o | h] / sigma, A = [n_c^T, n_c^T dR_j p_b, ..., (t + R p_b)^T, -1, ...].
+    """
+
+    __slots__ = ("points_b", "cidx", "sw", "n", "_rows", "_cols")
 
     def __init__(self, points_b: FloatArray, cidx: np.ndarray, sigma: FloatArray):
-        self.points_b, self.cidx, self.sw = points_b, cidx, 1.0 / sigma
+        self.points_b, self.cidx, self.sw = points_b, np.asarray(cidx, dtype=int), 1.0 / sigma
         self.n = int(points_b.shape[0])
+        self._index()
 
-    def rows(self, layout: StateLayout, x: FloatArray, R: FloatArray, dR: tuple) -> tuple[FloatArray, FloatArray]:
-        """h (m,), A (m, dim) dense (m is small: the points of the few constraint facades)."""
+    def _index(self) -> None:
+        self._rows = np.arange(self.n)[:, None]
+        self._cols = 6 + PLANE_DIM * self.cidx[:, None] + np.arange(PLANE_DIM)
+
+    def _build(self, layout: StateLayout, x: FloatArray, M9: FloatArray) -> FloatArray:
+        """Unwhitened [A_o | h] (m, no + 1)."""
         starts = KINEMATIC_DIM + PLANE_DIM * self.cidx
-        nd = x[starts[:, None] + np.arange(4)]
-        n, d = nd[:, :3], nd[:, 3]
-        q = self.points_b @ R.T + x[layout.pos]
-        h = np.einsum("ij,ij->i", n, q) - d
+        nd = x[starts[:, None] + np.arange(PLANE_DIM)]
+        n = nd[:, :3]
+        K12 = M9.reshape(3, 3, 4).transpose(1, 2, 0).reshape(3, 12)
+        Y = (self.points_b @ K12).reshape(-1, 4, 3)          # [R p, dR_w p, dR_p p, dR_k p]
+        G = np.einsum("ikj,ij->ik", Y, n)                     # [n^T R p, n^T dR_j p]
+        no = 6 + PLANE_DIM * layout.n_planes
+        E = np.zeros((self.n, no + 1))
+        E[:, :3] = n
+        E[:, 3:6] = G[:, 1:]
+        q = Y[:, 0, :] + x[layout.pos]
+        pl = np.empty((self.n, PLANE_DIM))
+        pl[:, :3] = q
+        pl[:, 3] = -1.0
+        E[self._rows, self._cols] = pl
+        E[:, no] = n @ x[layout.pos] + G[:, 0] - nd[:, 3]
+        return E
+
+    def rows(self, layout: StateLayout, x: FloatArray, M9: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """h (m,) m and A (m, dim) dense over the whole state (tests, gating)."""
+        E = self._build(layout, x, M9)
         A = np.zeros((self.n, layout.dim))
-        A[:, layout.pos] = n
-        for j in range(3):
-            A[:, 3 + j] = np.einsum("ij,ij->i", n, self.points_b @ dR[j].T)
-        rows = np.arange(self.n)[:, None]
-        A[rows, starts[:, None] + np.arange(3)] = q
-        A[np.arange(self.n), starts + 3] = -1.0
-        return h, A
+        A[:, :6] = E[:, :6]
+        A[:, KINEMATIC_DIM:] = E[:, 6:-1]
+        return E[:, -1].copy(), A
 
     def whitened(self, layout: StateLayout, x: FloatArray, M9: FloatArray) -> FloatArray:
-        """E (m, dim + 1) = [A | h] / sigma."""
-        R, dR = _split9(M9)
-        h, A = self.rows(layout, x, R, dR)
-        return np.column_stack([A, h]) * self.sw[:, None]
+        """E (m, no + 1) = [A_o | h] / sigma in the observed-component space."""
+        E = self._build(layout, x, M9)
+        E *= self.sw[:, None]
+        return E
 
     def subset(self, keep: np.ndarray) -> None:
         self.points_b, self.cidx, self.sw = self.points_b[keep], self.cidx[keep], self.sw[keep]
         self.n = int(self.points_b.shape[0])
+        self._index()
 
 
 # ------------------------------------------------------------------------------------------ constraints
@@ -256,7 +290,8 @@ def init_plane(points_b: FloatArray, sigma: FloatArray, layout: StateLayout, x: 
     """Least-squares plane of body points placed in the world with the pose in x.
 
     Returns (plane (4,) [n, d] with n . n_hint > 0, cross-covariance (4, dim) to x, covariance (4, 4)) or None
-    when the points do not span a plane (too few, or collinear within MIN_PLANE_INIT_SPREAD_SIGMA sigmas).
+    when the points do not span a plane (fewer than MIN_PLANE_INIT_POINTS, second principal RMS spread below
+    MIN_PLANE_INIT_SPREAD_M or below MIN_PLANE_INIT_ASPECT times the third, i.e. points along one scan line).
     Covariance: fit part sigma^2 (G^T W G)^-1 in the tangent (u1, u2, d) of the normal, mapped to [n, d], plus
     the pose part J_x P J_x^T with n = R n_b, d = d_b + n^T t.
     """
@@ -268,7 +303,7 @@ def init_plane(points_b: FloatArray, sigma: FloatArray, layout: StateLayout, x: 
     pw = points_b @ R.T + t
     c = pw.mean(axis=0)
     _, s, Vt = np.linalg.svd(pw - c, full_matrices=False)
-    if s[1] / np.sqrt(m) < MIN_PLANE_INIT_SPREAD_SIGMA * float(np.median(sigma)):
+    if s[1] / np.sqrt(m) < MIN_PLANE_INIT_SPREAD_M or s[1] < MIN_PLANE_INIT_ASPECT * s[2]:
         return None
     n = Vt[2]
     if n @ n_hint < 0:
@@ -368,10 +403,12 @@ class _Run:
         info["iterations"] = self._update(fixed, plane_rows, obs, linear=(n_rows == 0))
         if self.layout.n_planes and self.method == "projection":
             self._enforce()
-        used = np.unique(point_plane)
+        used = np.flatnonzero(np.bincount(point_plane, minlength=asg.n_planes))
         info["n_points"] = int(point_plane.shape[0])
         info["n_planes"] = int(used.shape[0])
-        info["plane_ids"] = frozenset(asg.plane_ids[i] for i in used)
+        ids = asg.plane_ids
+        info["plane_ids"] = frozenset(ids) if used.shape[0] == len(ids) else frozenset(map(ids.__getitem__,
+                                                                                          used.tolist()))
         if plane_rows is not None and plane_rows.n:
             info["active"] = True
         return info
@@ -421,18 +458,17 @@ class _Run:
     def _gate(self, fixed, plane_rows, point_plane, info):
         """Drop points whose innovation |h(x^-)| exceeds k sqrt(a P^- a^T + sigma^2)."""
         lay, x, P = self.layout, self.x, self.P
+        M9 = rotation_jacobian9(x[lay.rot])
         keeps = []
         if fixed is not None and fixed.n:
-            R, dR = euler_to_matrix(x[lay.rot]), euler_rate_jacobians(x[lay.rot])
-            h, A = fixed.rows(x[lay.pos], np.column_stack([R.ravel()] + [d.ravel() for d in dR]))
-            s = np.einsum("ij,ij->i", A @ P[lay.pose, lay.pose], A) + 1.0 / fixed.weights
+            h, A = fixed.rows(x[lay.pos], M9)
+            s = np.einsum("ij,ij->i", A @ P[lay.pose, lay.pose], A) + 1.0 / fixed.sw**2
             keep = np.abs(h) <= self.gate_k * np.sqrt(s)
             fixed.subset(keep)
             keeps.append(keep)
         if plane_rows is not None and plane_rows.n:
-            R, dR = euler_to_matrix(x[lay.rot]), euler_rate_jacobians(x[lay.rot])
-            h, A = plane_rows.rows(lay, x, R, dR)
-            s = np.einsum("ij,ij->i", A @ P, A) + 1.0 / plane_rows.weights
+            h, A = plane_rows.rows(lay, x, M9)
+            s = np.einsum("ij,ij->i", A @ P, A) + 1.0 / plane_rows.sw**2
             keep = np.abs(h) <= self.gate_k * np.sqrt(s)
             plane_rows.subset(keep)
             keeps.append(keep)
@@ -443,58 +479,63 @@ class _Run:
         return fixed, plane_rows, point_plane
 
     def _update(self, fixed, plane_rows, obs, linear: bool) -> int:
-        """The iterated implicit update in information form; returns the number of iterations."""
+        """The iterated implicit update in information form; returns the number of iterations.
+
+        Only the observed components o (pose, and the plane states if any) carry information J_oo, so with
+        S = I + J_oo P^-_oo every iterate is x_{m+1} = x^- - P^-_{:,o} S^-1 (g_o + J_oo (x^- - x_m)_o)
+        (push-through identity, 6x6 without planes); the final covariance is formed once per epoch as
+        P+ = L (I + L_o^T J_oo L_o)^-1 L^T with P^- = L L^T, which has no cancellation for precise points.
+        """
         lay = self.layout
         u = lay.dim
         x_minus, P_minus = self.x, self.P
-        L = _chol(P_minus)
-        I = np.eye(u)
-        pose = lay.pose
+        has_planes = lay.n_planes > 0
+        o = _observed_index(u) if has_planes else lay.pose    # observed components: pose, planes
+        P_oo = P_minus[np.ix_(o, o)] if has_planes else P_minus[lay.pose, lay.pose]
+        P_xo = P_minus[:, o]
+        no = 6 + (u - KINEMATIC_DIM)
+        I_o = np.eye(no)
         if obs is not None:
             w_obs = np.empty(6)
             w_obs[:3] = 1.0 / obs.sigma_position_m**2
             w_obs[3:] = 1.0 / obs.sigma_orientation_rad**2
-            z = np.concatenate([np.asarray(obs.t, dtype=float), np.asarray(obs.theta, dtype=float)])
-        perfect = self.method == "perfect_measurement" and lay.n_planes > 0
+            J_obs = np.diag(w_obs)
+            z_t = np.asarray(obs.t, dtype=float)
+            z_th = np.asarray(obs.theta, dtype=float)
+        perfect = self.method == "perfect_measurement" and has_planes
+        have_fixed = fixed is not None and fixed.n > 0
+        have_planes_rows = plane_rows is not None and plane_rows.n > 0
         xm = x_minus
         iterations = 0
         max_iter = 1 if linear and not perfect else self.max_iter
+        P_plus = None
         for it in range(max_iter):
             iterations = it + 1
-            J = np.zeros((u, u))
-            grad = np.zeros(u)
-            if (fixed is not None and fixed.n) or (plane_rows is not None and plane_rows.n):
-                theta = xm[lay.rot]
-                R = euler_to_matrix(theta)
-                dR = euler_rate_jacobians(theta)
-                if fixed is not None and fixed.n:
-                    M9 = np.column_stack([R.ravel(), dR[0].ravel(), dR[1].ravel(), dR[2].ravel()])
-                    h, A = fixed.rows(xm[lay.pos], M9)
-                    Aw = A * fixed.weights[:, None]
-                    J[pose, pose] += Aw.T @ A
-                    grad[pose] += Aw.T @ h
-                if plane_rows is not None and plane_rows.n:
-                    h, A = plane_rows.rows(lay, xm, R, dR)
-                    Aw = A * plane_rows.weights[:, None]
-                    J += Aw.T @ A
-                    grad += Aw.T @ h
-            if obs is not None:
-                r = np.empty(6)                       # h_pose(x_m) = [t, theta] - z, angle wrapped
-                r[:3] = xm[lay.pos] - z[:3]
-                r[3:] = wrap_angle(xm[lay.rot] - z[3:])
-                J[pose, pose] += np.diag(w_obs)
-                grad[pose] += w_obs * r
-            delta = x_minus - xm
-            delta[lay.rot] = wrap_angle(delta[lay.rot])
-            Minv = np.linalg.inv(I + L.T @ J @ L)
-            P_plus = L @ Minv @ L.T
-            x_new = x_minus - P_plus @ (grad + J @ delta)
+            JJ = np.zeros((no + 1, no + 1))      # [[J_oo, g_o], [g_o^T, h^T S^-1 h]]
+            if have_fixed or have_planes_rows:
+                M9 = rotation_jacobian9(xm[lay.rot])
+                if have_fixed:
+                    E = fixed.whitened(xm[lay.pos], M9)
+                    JJ7 = E.T @ E
+                    JJ[:6, :6] += JJ7[:6, :6]
+                    JJ[:6, no] += JJ7[:6, 6]
+                if have_planes_rows:
+                    E = plane_rows.whitened(lay, xm, M9)
+                    JJ += E.T @ E
+            J = JJ[:no, :no]
+            grad = JJ[:no, no]
+            if obs is not None:                   # h_pose(x_m) = [t, theta] - z, angle wrapped
+                J[:6, :6] += J_obs
+                grad[:3] += w_obs[:3] * (xm[lay.pos] - z_t)
+                grad[3:6] += w_obs[3:] * wrap_fast(xm[lay.rot] - z_th)
+            b = grad + J @ (x_minus[o] - xm[o])   # iterates stay continuous with x^- (no wrap needed)
+            x_new = x_minus - P_xo @ np.linalg.solve(I_o + J @ P_oo, b)
             if perfect:
+                P_plus = self._posterior(P_minus, J, o)
                 x_new, P_plus = perfect_measurement(lay, xm, x_new, P_plus, self.cons)
-            change = x_new - xm
-            change[lay.rot] = wrap_angle(change[lay.rot])
+            change = np.max(np.abs(x_new - xm))
             xm = x_new
-            if np.max(np.abs(change)) < self.tol:
+            if change < self.tol:
                 break
         if perfect:   # polish: the zero-noise rows relinearised at the result until g = 0
             for _ in range(_PROJ_MAX_ITER):
@@ -502,10 +543,22 @@ class _Run:
                 if np.max(np.abs(g)) < _PROJ_TOL:
                     break
                 xm, P_plus = perfect_measurement(lay, xm, xm, P_plus, self.cons)
-        xm = xm.copy()
-        xm[lay.rot] = wrap_angle(xm[lay.rot])
-        self.x, self.P = xm, 0.5 * (P_plus + P_plus.T)
+        else:
+            P_plus = self._posterior(P_minus, J, o)
+        xm[lay.rot] = wrap_fast(xm[lay.rot])
+        self.x, self.P = xm, P_plus
         return iterations
+
+    @staticmethod
+    def _posterior(P_minus: FloatArray, J_oo: FloatArray, o) -> FloatArray:
+        """P+ = (P^-^-1 + E_o^T J_oo E_o)^-1 = L (I + L_o^T J_oo L_o)^-1 L^T, symmetric."""
+        L = _chol(P_minus)
+        L_o = L[o]
+        M = L_o.T @ J_oo @ L_o
+        M.flat[::M.shape[0] + 1] += 1.0
+        X = L @ np.linalg.inv(M)
+        Pp = X @ L.T
+        return 0.5 * (Pp + Pp.T)
 
     def _enforce(self) -> None:
         if self.layout.n_planes == 0:
@@ -551,7 +604,10 @@ class IEKF:
         run = _Run(ctx)
         lay = run.layout
         for k, ep in enumerate(epochs):
-            info = run.step(ep)
+            try:
+                info = run.step(ep)
+            except np.linalg.LinAlgError as e:
+                raise EstimationError(f"update failed ({e})", "iekf", epoch=ep.index, variable="P") from None
             lay = run.layout
             x = run.x
             if not np.all(np.isfinite(x)):

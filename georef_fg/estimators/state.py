@@ -173,15 +173,22 @@ class SystemModel:
 
     def predict(self, layout: StateLayout, x: FloatArray, P: FloatArray, dt_s: float
                 ) -> tuple[FloatArray, FloatArray]:
-        """x^- = F x, P^- = F P F^T + Q (theta wrapped)."""
+        """x^- = F x, P^- = F P F^T + Q (theta wrapped; P^- symmetric up to rounding, the updates symmetrise)."""
         F, Q = self.matrices(layout, dt_s)
         xp = F @ x
-        xp[layout.rot] = wrap_angle(xp[layout.rot])
-        Pp = F @ P @ F.T + Q
-        return xp, 0.5 * (Pp + Pp.T)
+        xp[layout.rot] = wrap_fast(xp[layout.rot])
+        return xp, F @ P @ F.T + Q
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+
+_TAU = 2.0 * math.pi
+
+
+def wrap_fast(a: FloatArray) -> FloatArray:
+    """Angles (rad) into [-pi, pi), arrays only (conventions.wrap_angle without its scalar handling)."""
+    return np.remainder(a + math.pi, _TAU) - math.pi
+
 
 def pose_of(layout: StateLayout, x: FloatArray) -> Pose:
     """The Pose (t, theta) held in a state vector (copies)."""

@@ -7,11 +7,11 @@ are the pixel centres of rasterio's transform; the Slovenian 1 m tile (bounds on
 on whole metres. XYZ files list the nodes themselves.
 
 Project CRS -> world: the file grid is regular in the project CRS; the world (local ENU) frame is rotated by
-the meridian convergence and scaled by the projection's scale factor against it. `read_dtm` resamples the
-heights onto a regular world grid of the same resolution (exactly: for each world node the project point
-under it is found by iterating the exact frame conversion, and its bilinear file height converted back),
-so the bilinear surface is preserved up to second-order terms. For a LOCAL (engineering) frame the grid is
-only shifted, with no resampling.
+the meridian convergence and scaled by the projection's scale factor against it. `read_dtm` converts every
+file node exactly into the world frame (`DTM.nodes`; nothing is resampled, no node is lost); for a LOCAL
+(engineering) frame the grid is only shifted. `write_geotiff` writes such a DTM back exactly; a DTM defined
+on a regular *world* grid (simulations) with a projected frame is resampled once onto a project-CRS grid
+of the same resolution (bilinear; exact conversion of each node by iterating the frame transformation).
 """
 from __future__ import annotations
 
@@ -121,8 +121,19 @@ def _grid_from_axes(path: Path, xs: FloatArray, ys: FloatArray, z: FloatArray, k
     return _Grid(xs[0], ys[0], res, z, None, kind)
 
 
+def _sorted_unique(a: FloatArray) -> FloatArray:
+    """np.unique without the (slow, hash-based in numpy 2) generic path."""
+    s = np.sort(a)
+    return s[np.concatenate([[True], s[1:] != s[:-1]])]
+
+
 def _read_xyz(path: Path, text: str) -> _Grid:
-    cleaned = text.replace(",", " ").replace(";", " ")
+    first, _, rest = text.lstrip().partition("\n")
+    try:
+        [float(v) for v in first.replace(",", " ").replace(";", " ").split()]
+    except ValueError:
+        text = rest  # a header line such as 'x y z'
+    cleaned = text.replace(",", " ").replace(";", " ") if ("," in text or ";" in text) else text
     try:
         nums = np.array(cleaned.split(), dtype=float)
     except ValueError as exc:
@@ -132,7 +143,7 @@ def _read_xyz(path: Path, text: str) -> _Grid:
     P = nums.reshape(-1, 3)
     if not np.all(np.isfinite(P[:, :2])):
         raise ModelFileError("'x y z' DTM file contains NaN or infinite coordinates", path)
-    ux, uy = np.unique(P[:, 0]), np.unique(P[:, 1])
+    ux, uy = _sorted_unique(P[:, 0]), _sorted_unique(P[:, 1])
     if ux.size < 2 or uy.size < 2:
         raise ModelFileError("irregular grid: fewer than 2 distinct x or y values", path)
     res = float(np.min(np.diff(ux)))
@@ -148,7 +159,7 @@ def _read_xyz(path: Path, text: str) -> _Grid:
     if nx * ny > 50_000_000:
         raise ModelFileError(f"irregular grid: {nx} x {ny} lattice nodes for {len(P)} points", path)
     flat = cy.astype(np.int64) * nx + cx.astype(np.int64)
-    if np.unique(flat).size != flat.size:
+    if np.bincount(flat, minlength=nx * ny).max() > 1:
         raise ModelFileError("irregular grid: duplicate x y positions", path)
     z = np.full(nx * ny, np.nan)
     z[flat] = P[:, 2]
@@ -189,32 +200,16 @@ def _project_dtm(g: _Grid) -> DTM:
     return DTM(g.X0, g.Y0, g.res, g.heights, None, "")
 
 
-def _resample_to_world(g: _Grid, frame: LocalFrame, source: str, iterations: int = 3) -> DTM:
-    grid = _project_dtm(g)
+def _grid_to_world(g: _Grid, frame: LocalFrame, source: str) -> DTM:
+    """Exact conversion of every file node to the world frame (no resampling); see objectspace.dtm."""
     ny, nx = g.heights.shape
-    res_m = g.res * _unit_factor(frame.crs)
-    # world box covering the file grid
-    Xc = np.array([g.X0, g.X0 + (nx - 1) * g.res])
-    Yc = np.array([g.Y0, g.Y0 + (ny - 1) * g.res])
-    zref = float(np.nanmedian(g.heights))
-    corners = np.array([[x, y, zref] for x in Xc for y in Yc])
-    W = frame.to_local(corners)
-    e0 = np.floor(W[:, 0].min() / res_m) * res_m
-    n0 = np.floor(W[:, 1].min() / res_m) * res_m
-    mx = int(np.ceil((W[:, 0].max() - e0) / res_m)) + 1
-    my = int(np.ceil((W[:, 1].max() - n0) / res_m)) + 1
-    E, N = np.meshgrid(e0 + res_m * np.arange(mx), n0 + res_m * np.arange(my))
-    E, N = E.ravel(), N.ravel()
-    u = np.full(E.shape, zref - frame.origin[2])
-    for _ in range(iterations):
-        P = frame.to_project(np.column_stack([E, N, u]))
-        H = grid.height(P[:, :2])
-        good = np.isfinite(H)
-        Wp = frame.to_local(np.column_stack([P[:, 0], P[:, 1], np.where(good, H, zref)]))
-        u = np.where(good, Wp[:, 2], u)
-    u = np.where(good, u, np.nan)
-    log.debug("%s: resampled %dx%d project grid to %dx%d world grid", source, ny, nx, my, mx)
-    return DTM(e0, n0, res_m, u.reshape(my, mx), frame, source)
+    X, Y = np.meshgrid(g.X0 + g.res * np.arange(nx), g.Y0 + g.res * np.arange(ny))
+    H = g.heights
+    fill = float(np.nanmedian(H))
+    W = frame.to_local(np.column_stack([X.ravel(), Y.ravel(), np.where(np.isfinite(H), H, fill).ravel()]))
+    W = W.reshape(ny, nx, 3)
+    heights = np.where(np.isfinite(H), W[..., 2], np.nan)
+    return DTM(g.X0, g.Y0, g.res * _unit_factor(frame.crs), heights, frame, source, nodes=W)
 
 
 def _unit_factor(crs: pyproj.CRS | None) -> float:
@@ -265,7 +260,7 @@ def read_dtm(path: str | Path, crs: Any = None, frame: LocalFrame | None = None)
         if frame.is_local:
             o = frame.origin
             return DTM(g.X0 - o[0], g.Y0 - o[1], g.res, g.heights - o[2], frame, str(path))
-        return _resample_to_world(g, frame, str(path))
+        return _grid_to_world(g, frame, str(path))
     except GeorefError as exc:
         if exc.source is None:
             exc.source = str(path)
@@ -288,7 +283,18 @@ def write_geotiff(dtm: DTM, path: str | Path, crs: Any = None, iterations: int =
     path = Path(path)
     frame = dtm.frame
     res = dtm.resolution_m
-    if frame is None or frame.is_local:
+    if dtm.nodes is not None and frame is not None and not frame.is_local:
+        out_crs = frame.crs
+        ny, nx = dtm.shape
+        fill = float(np.nanmedian(dtm.heights))
+        nodes = dtm.nodes.reshape(-1, 3).copy()
+        bad = ~np.isfinite(nodes[:, 2])
+        nodes[bad, 2] = fill
+        P = frame.to_project(nodes)
+        X0, Y0 = dtm.x0, dtm.y0
+        res = dtm.resolution_m / _unit_factor(frame.crs)
+        Z = np.where(bad, np.nan, P[:, 2]).reshape(ny, nx)
+    elif frame is None or frame.is_local:
         off = np.zeros(3) if frame is None else frame.origin
         X0, Y0 = dtm.x0 + off[0], dtm.y0 + off[1]
         Z = dtm.heights + off[2]

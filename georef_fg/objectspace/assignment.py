@@ -4,7 +4,8 @@ Frames and units: body-frame points p_b (metres) are moved to the world frame (l
 pose, p_w = t + R(theta) p_b; planes are Hesse planes n.p - d = 0 in the world frame; the pose covariance is
 6x6 in the order [east, north, up, omega, phi, kappa] (m, rad).
 
-The steps, all vectorised over points (a loop runs over facades only once, in the constructor):
+The steps, all vectorised over points (Python loops run only over the facades, once in the constructor,
+and over the assigned planes to name them):
 
 1. **Predicted point uncertainty along the plane normal.** For point i and candidate plane normal n_i the
    signed distance s_i = n_i.(t + R p_b,i) - d has the pose Jacobian a_i = J_i^T n_i with
@@ -30,14 +31,20 @@ The steps, all vectorised over points (a loop runs over facades only once, in th
    (u horizontal along walls, v = n x u), over all (point, edge of its facade) pairs at once.
 3. **DTM.** Points not taken by a facade go to their DTM cell (`DTM.cell_id`, a 1 m grid, each cell the
    least-squares plane of its four nodes, `DTM.cell_planes`) if
-       |s_i| <= min(max(dtm_gate_m, gate_k_sigma * sigma_i), max_gate_m)
-   with sigma_i from step 1 with the cell normal and sigma_LS_DTM: dtm_gate_m (50 cm) is the floor that
-   covers terrain roughness and the DTM's interpolation error (kerbs, cambers), k*sigma widens it when the
-   pose is uncertain; clutter on the ground (cars, bins, people) mostly sits > 50 cm above it.
+       |s_i| <= min(max(dtm_gate_m, gate_k_sigma * sigma_pose_i), max_gate_m)
+   with sigma_pose_i from step 1 with the cell normal and without sigma_LS: dtm_gate_m (50 cm) is the DTM's
+   own tolerance (terrain roughness, interpolation error at kerbs and cambers), k*sigma_pose widens it when
+   the pose is uncertain. sigma_LS_DTM is left out on purpose: it is the thesis's weight of the DTM rows
+   (30 cm in the canyon), and k*30 cm = 90 cm would let the bodies of parked cars (0.3-1.5 m above the
+   ground, often covering whole cells) into the ground planes whatever the pose.
 4. **Robust per-plane test.** Per plane, median m and MAD of the signed distances; reject
-   |s_i - m| > mad_k * max(1.4826 MAD, MAD_SCALE_FLOOR_M). The floor (1 cm) stops a near-noise-free plane
-   (MAD ~ 0) from rejecting its own points for sub-centimetre differences; a linear trend of s across a
-   plane from an orientation error (roughly uniform spread) is never cut for mad_k >= 2 (a uniform
+   |s_i - m| > mad_k * max(1.4826 MAD, MAD_SCALE_FLOOR_M, sigma_rot_i). The floor (1 cm) stops a
+   near-noise-free plane (MAD ~ 0) from rejecting its own points for sub-centimetre differences.
+   sigma_rot_i, the orientation part of sigma_i (lever arm x attitude uncertainty, along n), covers the
+   spread an attitude error of the prediction puts into one plane's distances: without it, a wall seen at
+   5 m and at 30 m would keep only its larger patch (two clusters, small MAD) exactly when the far patch
+   carries the attitude information. A translation error shifts a whole plane and needs no allowance. A
+   linear trend across a plane (roughly uniform spread) is never cut for mad_k >= 2 (a uniform
    distribution's 1.4826 MAD is 0.74 of its half-width).
 5. **Minimum support.** Planes with fewer than min_points_per_plane (model) / min_dtm_points_per_cell (DTM)
    surviving points are dropped: a handful of points cannot tell a plane from clutter and adds little.
@@ -75,6 +82,41 @@ _MAX_CACHED_CELLS = 4_000_000
 # --------------------------------------------------------------------------------------------------------------
 # uncertainty of the predicted point along a normal
 # --------------------------------------------------------------------------------------------------------------
+def _jacobian_from_rotated(q: FloatArray, n: FloatArray, E: FloatArray) -> FloatArray:
+    """(N,6) a_i from q_i = R p_b,i (N,3), normals n (N,3) and E = world_angular_rate_matrix(theta)."""
+    a = np.empty((q.shape[0], 6))
+    a[:, :3] = n
+    c = np.empty_like(q)
+    c[:, 0] = q[:, 1] * n[:, 2] - q[:, 2] * n[:, 1]
+    c[:, 1] = q[:, 2] * n[:, 0] - q[:, 0] * n[:, 2]
+    c[:, 2] = q[:, 0] * n[:, 1] - q[:, 1] * n[:, 0]
+    a[:, 3:] = c @ E
+    return a
+
+
+def _sigma_from_rotated(q: FloatArray, n: FloatArray, C: FloatArray | None, E: FloatArray,
+                        sigma_ls_m: float) -> tuple[FloatArray, FloatArray]:
+    """(sigma_i (N,) with sigma_LS, sigma_rot_i (N,): the orientation part alone) in metres."""
+    var = np.full(q.shape[0], float(sigma_ls_m) ** 2)
+    if C is None:
+        return np.sqrt(var), np.zeros(q.shape[0])
+    a = _jacobian_from_rotated(q, n, E)
+    var += ((a @ C) * a).sum(axis=1)
+    ar = a[:, 3:]
+    var_rot = ((ar @ C[3:, 3:]) * ar).sum(axis=1)
+    return np.sqrt(np.maximum(var, 0.0)), np.sqrt(np.maximum(var_rot, 0.0))
+
+
+def _check_cov(pose_cov: FloatArray | None) -> FloatArray | None:
+    """Symmetrised 6x6 covariance, or None if absent / all zero."""
+    if pose_cov is None:
+        return None
+    C = np.asarray(pose_cov, dtype=float)
+    if C.shape != (6, 6):
+        raise ValueError(f"pose_cov must be 6x6, got {C.shape}")
+    return 0.5 * (C + C.T) if np.any(C) else None
+
+
 def pose_normal_jacobian(points_b: FloatArray, pose: Pose, normals: FloatArray) -> FloatArray:
     """a_i = J_i^T n_i: derivative of the signed distance n_i.(t + R p_b,i) - d w.r.t. [t, theta].
 
@@ -83,30 +125,16 @@ def pose_normal_jacobian(points_b: FloatArray, pose: Pose, normals: FloatArray) 
     so n . (dR/dtheta_k p) = e_k . ((R p) x n): one cross product and a 3x3 product for all points."""
     P = np.asarray(points_b, dtype=float).reshape(-1, 3)
     n = np.broadcast_to(np.asarray(normals, dtype=float), P.shape)
-    q = P @ pose.R.T
-    a = np.empty((P.shape[0], 6))
-    a[:, :3] = n
-    c = np.empty_like(q)
-    c[:, 0] = q[:, 1] * n[:, 2] - q[:, 2] * n[:, 1]
-    c[:, 1] = q[:, 2] * n[:, 0] - q[:, 0] * n[:, 2]
-    c[:, 2] = q[:, 0] * n[:, 1] - q[:, 1] * n[:, 0]
-    a[:, 3:] = c @ world_angular_rate_matrix(pose.theta)
-    return a
+    return _jacobian_from_rotated(P @ pose.R.T, n, world_angular_rate_matrix(pose.theta))
 
 
 def predicted_sigma(points_b: FloatArray, pose: Pose, pose_cov: FloatArray | None, normals: FloatArray,
-                    sigma_ls_m: float | FloatArray = 0.0) -> FloatArray:
+                    sigma_ls_m: float = 0.0) -> FloatArray:
     """(N,) sigma_i = sqrt(a_i^T Sigma_pose a_i + sigma_LS^2) in metres (see module docstring, step 1)."""
     P = np.asarray(points_b, dtype=float).reshape(-1, 3)
-    var = np.zeros(P.shape[0]) + np.asarray(sigma_ls_m, dtype=float) ** 2
-    if pose_cov is not None:
-        C = np.asarray(pose_cov, dtype=float)
-        if C.shape != (6, 6):
-            raise ValueError(f"pose_cov must be 6x6, got {C.shape}")
-        if np.any(C):
-            a = pose_normal_jacobian(P, pose, normals)
-            var = var + ((a @ (0.5 * (C + C.T))) * a).sum(axis=1)
-    return np.sqrt(np.clip(var, 0.0, None))
+    n = np.broadcast_to(np.asarray(normals, dtype=float), P.shape)
+    return _sigma_from_rotated(P @ pose.R.T, n, _check_cov(pose_cov), world_angular_rate_matrix(pose.theta),
+                               sigma_ls_m)[0]
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -120,9 +148,10 @@ def group_median(x: FloatArray, group: np.ndarray, n_groups: int) -> FloatArray:
     med = np.full(n_groups, np.nan)
     if x.size == 0:
         return med
-    lo_x, hi_x = (float(x.min()), float(x.max())) if x.size else (0.0, 0.0)
-    if np.isfinite(lo_x) and np.isfinite(hi_x) and n_groups * (hi_x - lo_x + 1.0) < 1e9:
-        # one float sort on group * W + x (W > range of x): exact order, faster than lexsort
+    lo_x, hi_x = float(x.min()), float(x.max())
+    if np.isfinite(lo_x) and np.isfinite(hi_x) and n_groups * (hi_x - lo_x + 1.0) < 1e6:
+        # one float sort on group * W + x (W > range of x), faster than lexsort; keys < 1e6 resolve
+        # differences of 1e-10 (m), far below anything a median of laser distances could notice
         w = (hi_x - lo_x) + 1.0
         xs = x[np.argsort(g * w + (x - lo_x))]
     else:
@@ -136,13 +165,18 @@ def group_median(x: FloatArray, group: np.ndarray, n_groups: int) -> FloatArray:
 
 
 def robust_inliers(s: FloatArray, group: np.ndarray, n_groups: int, k: float,
-                   floor_m: float = MAD_SCALE_FLOOR_M) -> np.ndarray:
-    """(N,) bool: |s - median_g| <= k * max(1.4826 MAD_g, floor_m), per group g."""
+                   floor_m: float = MAD_SCALE_FLOOR_M, sigma_rot_m: FloatArray | None = None) -> np.ndarray:
+    """(N,) bool: |s_i - median_g| <= k * max(1.4826 MAD_g, floor_m, sigma_rot_i), per group g.
+
+    sigma_rot_m (N,): the part of each point's predicted sigma due to the orientation uncertainty; a tilt of
+    the predicted pose spreads the distances of one plane by up to that much (module docstring, step 4)."""
     med = group_median(s, group, n_groups)
     dev = np.abs(s - med[group])
     mad = group_median(dev, group, n_groups)
-    scale = np.maximum(_MAD_TO_SIGMA * mad, floor_m)
-    return dev <= k * scale[group]
+    scale = np.maximum(_MAD_TO_SIGMA * mad, floor_m)[group]
+    if sigma_rot_m is not None:
+        scale = np.maximum(scale, sigma_rot_m)
+    return dev <= k * scale
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -203,6 +237,11 @@ class PolygonIndex:
         pu = np.einsum("ij,ij->i", rel, np.take(self.u, fi, axis=0))
         pv = np.einsum("ij,ij->i", rel, np.take(self.v, fi, axis=0))
         ne = self.edge_count[fi]
+        if np.any(ne == 0):  # a facade without edges contains nothing (not produced by the readers)
+            out = np.zeros(m, dtype=bool)
+            has = np.flatnonzero(ne > 0)
+            out[has] = self.inside(P[has], fi[has], buffer_m)
+            return out
         total = int(ne.sum())
         pair_start = np.cumsum(ne) - ne
         pe = np.arange(total) + np.repeat(self.edge_start[fi] - pair_start, ne)
@@ -290,6 +329,11 @@ class PlaneAssigner:
         self.last_stats = AssignmentStats()
         self._cell_cache: tuple[np.ndarray, FloatArray, FloatArray] | None = None
 
+    @classmethod
+    def from_config(cls, model: Any, dtm: Any | None, config: Any) -> "PlaneAssigner":
+        """From an EstimationConfig: its assignment thresholds, measurement noise and constraint facades."""
+        return cls(model, dtm, config.assignment, config.measurement, tuple(config.constraints.facades))
+
     def _cell_planes(self, cells: np.ndarray) -> tuple[FloatArray, FloatArray]:
         """DTM.cell_planes with a lazy per-cell cache (the DTM does not change; saves the 3x3 eigen-solves)."""
         n_cells = int(getattr(self.dtm, "n_cells", 0))
@@ -313,40 +357,48 @@ class PlaneAssigner:
 
     def assign_with_stats(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray | None
                           ) -> tuple[Assignment, AssignmentStats]:
+        """assign() plus the counts of every stage (also kept in `last_stats`)."""
         cfg, noise = self.cfg, self.noise
         P = np.asarray(points_b, dtype=float).reshape(-1, 3)
         N = P.shape[0]
         if N == 0:
             self.last_stats = AssignmentStats()
             return Assignment.empty(), self.last_stats
-        finite = np.isfinite(P).all(axis=1)
-        n_nonfinite = int(N - finite.sum())
-        if n_nonfinite:
+        n_nonfinite = 0
+        if not np.isfinite(P[:, 0] + P[:, 1] + P[:, 2]).all():
+            finite = np.isfinite(P).all(axis=1)
+            n_nonfinite = int(N - finite.sum())
             P = P[finite]
-        Pw = pose.transform(P)
+        C = _check_cov(pose_cov)
+        E = world_angular_rate_matrix(pose.theta)
+        Q = P @ pose.R.T                   # rotated lever arms R p_b
+        Pw = Q + pose.t
         M = P.shape[0]
         F = len(self._facade_ids)
         label = np.full(M, -1, dtype=np.int64)   # plane label: facade index, or F + DTM cell rank
-        s_all = np.zeros(M)
+        s_all = np.zeros(M)                      # signed distance to the candidate plane
+        srot_all = np.zeros(M)                   # orientation part of its predicted sigma
         n_gate = n_poly = n_dtm = 0
 
         # ---- building model ------------------------------------------------------------------------------
         if self._has_facades and M:
             fi, _, _ = self.model.closest_facade(Pw, kinds=self._kinds)
             cand = np.flatnonzero(fi >= 0)
-            f = fi[cand]
+            f = np.take(fi, cand)
             n = np.take(self._poly.normals, f, axis=0)
-            s = np.einsum("ij,ij->i", Pw[cand], n) - self._poly.d[f]
-            sig = predicted_sigma(P[cand], pose, pose_cov, n, noise.sigma_ls_model_m)
+            pw = np.take(Pw, cand, axis=0)
+            s = np.einsum("ij,ij->i", pw, n) - np.take(self._poly.d, f)
+            sig, srot = _sigma_from_rotated(np.take(Q, cand, axis=0), n, C, E, noise.sigma_ls_model_m)
             gate = np.minimum(cfg.gate_k_sigma * sig + cfg.generalisation_allowance_m, cfg.max_gate_m)
-            g = np.abs(s) <= gate
-            cand, f, s = cand[g], f[g], s[g]
+            g = np.flatnonzero(np.abs(s) <= gate)
+            cand, f, s, srot, pw = cand[g], f[g], s[g], srot[g], np.take(pw, g, axis=0)
             n_gate = int(cand.size)
-            ins = self._poly.inside(Pw[cand], f, cfg.polygon_buffer_m)
-            cand, f, s = cand[ins], f[ins], s[ins]
+            ins = np.flatnonzero(self._poly.inside(pw, f, cfg.polygon_buffer_m))
+            cand, f, s, srot = cand[ins], f[ins], s[ins], srot[ins]
             n_poly = int(cand.size)
             label[cand] = f
             s_all[cand] = s
+            srot_all[cand] = srot
 
         # ---- DTM ---------------------------------------------------------------------------------------------
         cells = np.zeros(0, dtype=np.int64)
@@ -355,22 +407,24 @@ class PlaneAssigner:
         if self.dtm is not None:
             rest = np.flatnonzero(label < 0)
             if rest.size:
-                cid = np.asarray(self.dtm.cell_id(Pw[rest, :2]), dtype=np.int64)
-                ok = cid >= 0
+                cid = np.asarray(self.dtm.cell_id(np.take(Pw[:, :2], rest, axis=0)), dtype=np.int64)
+                ok = np.flatnonzero(cid >= 0)
                 rest, cid = rest[ok], cid[ok]
             if rest.size:
                 cells, rank = np.unique(cid, return_inverse=True)
                 rank = rank.reshape(-1)
                 cell_n, cell_d = self._cell_planes(cells)
-                n = cell_n[rank]
-                s = np.einsum("ij,ij->i", Pw[rest], n) - cell_d[rank]
-                sig = predicted_sigma(P[rest], pose, pose_cov, n, noise.sigma_ls_dtm_m)
+                n = np.take(cell_n, rank, axis=0)
+                s = np.einsum("ij,ij->i", np.take(Pw, rest, axis=0), n) - np.take(cell_d, rank)
+                # pose part only: dtm_gate_m is the DTM's own tolerance (module docstring, step 3)
+                sig, srot = _sigma_from_rotated(np.take(Q, rest, axis=0), n, C, E, 0.0)
                 gate = np.minimum(np.maximum(cfg.dtm_gate_m, cfg.gate_k_sigma * sig), cfg.max_gate_m)
-                g = np.isfinite(s) & (np.abs(s) <= gate)
-                rest, rank, s = rest[g], rank[g], s[g]
+                g = np.flatnonzero(np.isfinite(s) & (np.abs(s) <= gate))
+                rest, rank, s, srot = rest[g], rank[g], s[g], srot[g]
                 n_dtm = int(rest.size)
                 label[rest] = F + rank
                 s_all[rest] = s
+                srot_all[rest] = srot
 
         # ---- robust test and minimum support per plane --------------------------------------------------------
         # points sorted by plane label (stable: input order within a plane); groups without further sorts
@@ -386,7 +440,7 @@ class PlaneAssigner:
             np.not_equal(lab[1:], lab[:-1], out=new[1:])
             grp = np.cumsum(new) - 1
             labels = lab[new]
-            keep = robust_inliers(s_all[sel], grp, labels.size, cfg.mad_k)
+            keep = robust_inliers(s_all[sel], grp, labels.size, cfg.mad_k, sigma_rot_m=srot_all[sel])
             n_mad = int(sel.size - keep.sum())
             sel, grp = sel[keep], grp[keep]
             counts = np.bincount(grp, minlength=labels.size)
@@ -413,7 +467,8 @@ class PlaneAssigner:
         kinds = tuple(self._facade_kind[i] for i in fm) + ("dtm",) * int(cr.size)
         sigma_plane = np.where(is_model, noise.sigma_ls_model_m, noise.sigma_ls_dtm_m)
         n_assigned_model = int(is_model[pidx].sum())
-        asg = Assignment(points_b=P[sel], normals=pn[pidx], offsets=pd[pidx], sigma_m=sigma_plane[pidx],
+        asg = Assignment(points_b=np.take(P, sel, axis=0), normals=np.take(pn, pidx, axis=0),
+                         offsets=np.take(pd, pidx), sigma_m=np.take(sigma_plane, pidx),
                          plane_index=pidx.astype(np.int64), plane_ids=ids, plane_kind=kinds,
                          n_rejected=int(N - sel.size))
         stats = AssignmentStats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small,

@@ -43,20 +43,31 @@ def clean_ring(ring: ArrayLike, tol: float = 1e-9) -> FloatArray:
     return P
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (3), broadcasting; much faster than np.cross for small arrays."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def ring_area_vector(ring: ArrayLike) -> FloatArray:
     """Newell's vector of a ring (M,3): direction = normal by the right-hand rule, length = area (m^2)."""
     P = np.asarray(ring, dtype=float)
-    Q = np.roll(P, -1, axis=0)
-    c = P.mean(axis=0)  # centring keeps precision for coordinates far from the origin
-    return 0.5 * np.cross(P - c, Q - c).sum(axis=0)
+    P = P - P.mean(axis=0)  # centring keeps precision for coordinates far from the origin
+    Q = np.concatenate([P[1:], P[:1]])
+    return 0.5 * _cross(P, Q).sum(axis=0)
 
 
 def _plane_basis(n: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Two unit vectors u, v with (u, v, n) right-handed."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(a, n)
-    u /= np.linalg.norm(u)
-    return u, np.cross(n, u)
+    n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
+    if abs(n0) < 0.9:   # u = e_x x n
+        u = np.array([0.0, -n2, n1])
+    else:               # u = e_y x n
+        u = np.array([n2, 0.0, -n0])
+    u /= np.sqrt(u @ u)
+    v = np.array([n1 * u[2] - n2 * u[1], n2 * u[0] - n0 * u[2], n0 * u[1] - n1 * u[0]])
+    return u, v
 
 
 def facade_from_rings(id: str, kind: str, building_id: str, exterior: ArrayLike,
@@ -72,14 +83,14 @@ def facade_from_rings(id: str, kind: str, building_id: str, exterior: ArrayLike,
     ext = clean_ring(exterior)
     if not np.all(np.isfinite(ext)):
         raise ValueError(f"polygon {id}: non-finite coordinates")
-    if len(np.unique(ext.round(9), axis=0)) < 3:
+    if len(set(map(tuple, ext.round(9).tolist()))) < 3:
         raise DegeneratePolygonError(f"polygon {id} has fewer than three distinct vertices")
     hs = []
     for h in holes:
         hh = clean_ring(h)
         if not np.all(np.isfinite(hh)):
             raise ValueError(f"polygon {id}: non-finite coordinates in an interior ring")
-        if len(np.unique(hh.round(9), axis=0)) >= 3:
+        if len(set(map(tuple, hh.round(9).tolist()))) >= 3:
             hs.append(hh)
         else:
             log.debug("polygon %s: degenerate interior ring dropped", id)
@@ -128,13 +139,13 @@ def _ray_triangle_hits(orig: FloatArray, dirs: FloatArray, A: FloatArray, B: Flo
     """Moller-Trumbore: rays (R,3)+(R,3) vs triangles (T,3)x3 -> (R,T) bool, hits with t > 1e-6 m."""
     e1 = B - A
     e2 = C - A
-    p = np.cross(dirs[:, None, :], e2[None, :, :])            # (R,T,3)
+    p = _cross(dirs[:, None, :], e2[None, :, :])              # (R,T,3)
     det = np.einsum("rtk,tk->rt", p, e1)
     ok = np.abs(det) > eps
     inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
     s = orig[:, None, :] - A[None, :, :]
     uu = np.einsum("rtk,rtk->rt", s, p) * inv
-    q = np.cross(s, e1[None, :, :])
+    q = _cross(s, e1[None, :, :])
     vv = np.einsum("rk,rtk->rt", dirs, q) * inv
     t = np.einsum("tk,rtk->rt", e2, q) * inv
     return ok & (uu >= 0) & (vv >= 0) & (uu + vv <= 1) & (t > 1e-6)
@@ -172,7 +183,7 @@ def orient_outward(facades: list[Facade], meshes: list[tuple[FloatArray, np.ndar
             a, b, c = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
             tris_A.append(a); tris_B.append(b); tris_C.append(c)
             owner.append(np.full(len(T), i))
-            ar = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+            ar = np.linalg.norm(_cross(b - a, c - a), axis=1)
             k = int(np.argmax(ar))
             origins[i] = (a[k] + b[k] + c[k]) / 3.0
         if not owner:

@@ -159,7 +159,9 @@ def make_figures(data: ResultsData, clouds: CloudSet | None = None) -> list[Figu
     p = F.plot_plan_view(out / "plan_view.png", lines, _facades(getattr(ds, "model", None)),
                          getattr(ds, "dtm", None), ref_xy, origin_label=origin_label,
                          pose_xy=data.trajectories["pose"].positions_world() if "pose" in data.trajectories
-                         else None)
+                         else None,
+                         start_end_xy=(data.reference.xyz if data.reference is not None
+                                       else data.trajectories[primary].positions_world()))
     figs.append(FigureInfo("plan_view", p, "Plan view of the estimated trajectories over the LoD-2 walls, "
                            "roof footprints and the DTM (cf. thesis Fig. 5.12)."
                            + ("" if ds is not None else " No dataset available: model and DTM not drawn.")))
@@ -167,7 +169,8 @@ def make_figures(data: ResultsData, clouds: CloudSet | None = None) -> list[Figu
     # Fig. 5.13 / 5.16: point clouds
     if clouds is not None and len(clouds.points_all):
         p = F.plot_point_clouds(out / f"clouds_{clouds.name}.png", clouds.points_all, clouds.points_assigned,
-                                title=f"Point clouds transformed with the {clouds.name} poses")
+                                title=f"Point clouds transformed with the {clouds.name} poses",
+                                travel_direction_deg=_travel_direction_deg(data.trajectories[clouds.name]))
         figs.append(FigureInfo("clouds", p, f"Points of all epochs transformed with the {clouds.name} poses: "
                                "(a) all subsampled points, (b) only the points assigned to model planes and DTM "
                                "cells; colour = altitude (cf. thesis Fig. 5.13/5.16)."))
@@ -212,8 +215,9 @@ def make_figures(data: ResultsData, clouds: CloudSet | None = None) -> list[Figu
             p = F.plot_error_bands(out / "error_bands.png", band, t0=t0,
                                    title="Position error with ±3σ bands: " + " vs ".join(pair))
             figs.append(FigureInfo("error_bands", p, "Reflector position error against the laser tracker with "
-                                   "the estimated ±3σ band of the position: " + " (filter) vs ".join(pair)
-                                   + (" (smoother)." if len(pair) == 2 else ".")))
+                                   "the estimated ±3σ bounds (dashed) of the position: " + " (filter) vs ".join(pair)
+                                   + (" (smoother)." if len(pair) == 2 else ".")
+                                   + " The y range is set by the epochs after the start-up."))
 
         # NEES
         from georef_fg.evaluation.metrics import chi2_interval
@@ -226,6 +230,15 @@ def make_figures(data: ResultsData, clouds: CloudSet | None = None) -> list[Figu
                                    "with the two-sided 95 % chi-square interval; inside in about 95 % of the "
                                    "epochs for a consistent estimator."))
     return figs
+
+
+def _travel_direction_deg(tr) -> float | None:
+    """Angle (deg, from east, counter-clockwise) of the overall horizontal direction of travel."""
+    p = tr.positions_world()
+    if len(p) < 2:
+        return None
+    d = p[-1, :2] - p[0, :2]
+    return float(np.degrees(np.arctan2(d[1], d[0]))) if np.linalg.norm(d) > 0.5 else None
 
 
 def _first(order, available) -> str | None:

@@ -93,10 +93,13 @@ def _relative_time(times: FloatArray, t0: float | None = None) -> FloatArray:
 def plot_plan_view(path: str | Path, trajectories: Mapping[str, FloatArray], facades: Sequence | None = None,
                    dtm=None, reference_xy: FloatArray | None = None, margin_m: float = 25.0,
                    title: str = "Trajectories over the building model and DTM (plan view)",
-                   origin_label: str = "", pose_xy: FloatArray | None = None) -> Path:
+                   origin_label: str = "", pose_xy: FloatArray | None = None,
+                   start_end_xy: FloatArray | None = None) -> Path:
     """Plan view (Fig. 5.12). trajectories: name -> (K,2|3) world (local ENU) m; facades: Facade objects
     (walls drawn as lines, roofs/ground as light footprints); dtm: object with x0, y0, resolution_m,
-    heights (ny,nx) (node grid, local frame); reference_xy: (M,2) laser-tracker positions."""
+    heights (ny,nx) (node grid, local frame); reference_xy: (M,2) laser-tracker positions; pose_xy: (K,2)
+    pose information, drawn as faint dots; start_end_xy: (K,2) track whose first/last points mark start and
+    end (default: the first trajectory)."""
     fig = Figure(figsize=(8.0, 7.6), layout="constrained")
     ax = fig.add_subplot()
     all_xy = np.vstack([np.asarray(v, float)[:, :2] for v in trajectories.values() if len(v)] or [np.zeros((1, 2))])
@@ -149,7 +152,7 @@ def plot_plan_view(path: str | Path, trajectories: Mapping[str, FloatArray], fac
         xy = np.asarray(xy, float)
         st = style(name, i)
         ax.plot(xy[:, 0], xy[:, 1], linewidth=1.0, zorder=4 + i, label=name, **st)
-    first = np.asarray(next(iter(trajectories.values())), float)
+    first = np.asarray(start_end_xy if start_end_xy is not None else next(iter(trajectories.values())), float)
     if len(first):
         ax.plot(*first[0, :2], marker="o", color="black", markersize=6, linestyle="none", zorder=20, label="start")
         ax.plot(*first[-1, :2], marker="s", color="black", markersize=6, linestyle="none", zorder=20, label="end")
@@ -175,9 +178,11 @@ def _subsample(points: FloatArray, max_points: int, seed: int) -> FloatArray:
     return p[np.sort(idx)]
 
 
-def _side_azimuth(points: FloatArray) -> float:
+def _side_azimuth(points: FloatArray, direction_deg: float | None = None) -> float:
     """Viewing azimuth (deg): from behind along the main horizontal direction of the cloud, 35 deg to the side
     (both sides of a street stay visible, the near one does not hide the far one)."""
+    if direction_deg is not None:
+        return float(direction_deg + 180.0 + 35.0)
     if len(points) < 3:
         return -60.0
     xy = points[:, :2] - points[:, :2].mean(axis=0)
@@ -188,9 +193,12 @@ def _side_azimuth(points: FloatArray) -> float:
 
 def plot_point_clouds(path: str | Path, points_all: FloatArray, points_assigned: FloatArray | None = None,
                       title: str = "Transformed point clouds", view: str = "oblique",
-                      max_points: int = 150_000, seed: int = 0, z_range: tuple[float, float] | None = None) -> Path:
+                      max_points: int = 150_000, seed: int = 0, z_range: tuple[float, float] | None = None,
+                      travel_direction_deg: float | None = None) -> Path:
     """Fig. 5.13/5.16: (N,3) world points (all), (M,3) assigned points, coloured by altitude on one shared
-    scale; view "plan" (top-down) or "oblique" (3D perspective). Randomly subsampled to max_points each."""
+    scale; view "plan" (top-down) or "oblique" (3D perspective, from behind and above along
+    travel_direction_deg, the mathematical angle of the direction of travel from east; default: the cloud's
+    main horizontal axis). Randomly subsampled to max_points each."""
     panels = [("(a) all points", points_all)]
     if points_assigned is not None:
         panels.append(("(b) assigned points only", points_assigned))
@@ -223,7 +231,7 @@ def plot_point_clouds(path: str | Path, points_all: FloatArray, points_assigned:
             ax.set_zlim(box_lo[2], box_hi[2])
             ext = box_hi - box_lo
             ax.set_box_aspect((ext[0], ext[1], max(ext[2], 0.15 * max(ext[0], ext[1]))), zoom=1.0)
-            ax.view_init(elev=30, azim=_side_azimuth(pa))
+            ax.view_init(elev=30, azim=_side_azimuth(pa, travel_direction_deg))
             ax.set_xlabel("east [m]", labelpad=6)
             ax.set_ylabel("north [m]", labelpad=6)
             ax.set_zlabel("up [m]", labelpad=2)
@@ -247,6 +255,24 @@ def plot_pose_change(path: str | Path, times_s: FloatArray, positions: FloatArra
     t = _relative_time(times_s)
     dpos = np.asarray(positions, float) - np.asarray(positions, float)[0]
     dang = (np.asarray(euler_deg, float) - np.asarray(euler_deg, float)[0] + 180.0) % 360.0 - 180.0
+    sx, se = np.asarray(sigma_xyz_m, float), np.asarray(sigma_euler_deg, float)
+    constant = bool(len(t) and np.ptp(sx, axis=0).max() == 0 and np.ptp(se, axis=0).max() == 0)
+    if constant:  # e.g. the pose information: two flat lines would waste half the figure
+        fig = Figure(figsize=(9.0, 5.6), layout="constrained")
+        axs = fig.subplots(2, 1, sharex=True)
+        for a in range(3):
+            axs[0].plot(t, dpos[:, a], color=AXIS_COLORS[a], linewidth=0.9, label=AXIS_LABELS[a])
+            axs[1].plot(t, dang[:, a], color=AXIS_COLORS[a], linewidth=0.9, label=ANGLE_LABELS[a])
+        axs[0].set_ylabel("position change [m]")
+        axs[1].set_ylabel("orientation change [°]")
+        for ax, lab in zip(axs, "ab"):
+            ax.grid(True, linewidth=0.3, alpha=0.5)
+            ax.legend(loc="upper right", fontsize=8, ncol=3, framealpha=0.85)
+            ax.set_title(f"({lab})", loc="left", fontsize=9)
+        axs[-1].set_xlabel("time since first epoch [s]")
+        sig = ", ".join(f"{1000 * v:g} mm" for v in sx[0]) + "; " + ", ".join(f"{v:g}°" for v in se[0])
+        fig.suptitle(f"{name}: pose change since the first epoch (constant σ: {sig})")
+        return _save(fig, path)
     fig = Figure(figsize=(9.0, 10.0), layout="constrained")
     axs = fig.subplots(4, 1, sharex=True)
     for a in range(3):
@@ -317,8 +343,9 @@ def plot_cumulative_rmse(path: str | Path, series: Mapping[str, tuple[FloatArray
             st, sv, slabel, binary = secondary
             _secondary(ax, np.asarray(st, float) - t0, sv, slabel, binary)
         for i, (name, (ts, cr)) in enumerate(series.items()):
-            ax.plot(np.asarray(ts, float) - t0, 100.0 * np.asarray(cr, float)[:, a], linewidth=1.2,
-                    label=name, **style(name, i))
+            st = style(name, i)
+            ax.plot(np.asarray(ts, float) - t0, 100.0 * np.asarray(cr, float)[:, a],
+                    linewidth=1.8 if st["linestyle"] == ":" else 1.2, label=name, **st)
         ax.set_ylabel(f"RMSE {AXIS_LABELS[a]} [cm]" + (" (log)" if log_scale else ""))
         if log_scale:
             vals = np.concatenate([100.0 * np.asarray(cr, float)[:, a] for _, cr in series.values()])
@@ -356,12 +383,16 @@ def plot_error_bands(path: str | Path, series: Mapping[str, tuple[FloatArray, Fl
             ax.plot(tt, s3, color=st["color"], linewidth=1.1, linestyle="--", label=f"{name} ±3σ")
             ax.plot(tt, -s3, color=st["color"], linewidth=1.1, linestyle="--")
             ax.plot(tt, e, color=st["color"], linewidth=0.7, alpha=0.9, label=f"{name} error")
-            fin = np.abs(e[np.isfinite(e)])
+            # y range from the epochs after the start-up (first 10 %), so that the start-up does not squash
+            # the rest; the start-up may leave the plot (said in the caption)
+            after = slice(len(e) // 10, None)
+            fin = np.abs(e[after][np.isfinite(e[after])])
+            s_after = s3[after][np.isfinite(s3[after])]
             if fin.size:
-                lim = max(lim, float(np.percentile(fin, 99.5)))
+                lim = max(lim, float(np.percentile(fin, 99.5)), float(np.max(s_after)) if s_after.size else 0.0)
         ax.axhline(0.0, color="black", linewidth=0.5)
         if lim > 0:
-            ax.set_ylim(-2.0 * lim, 2.0 * lim)  # start-up sigmas (metres) would hide the errors otherwise
+            ax.set_ylim(-1.3 * lim, 1.3 * lim)
         ax.set_ylabel(f"{AXIS_LABELS[a]} [cm]")
         ax.grid(True, linewidth=0.3, alpha=0.5)
     handles, labels = axs[0].get_legend_handles_labels()

@@ -86,12 +86,12 @@ class InnerCourtyardWorld(_Frozen):
     """A closed courtyard: a ring of LoD-2 buildings around a yard with a gently sloping terrain."""
 
     kind: Literal["inner_courtyard"] = "inner_courtyard"
-    yard_size_m: tuple[float, float] = (52.0, 40.0)   # east-west, north-south inner extent
+    yard_size_m: tuple[float, float] = (32.0, 26.0)   # east-west, north-south inner extent
     buildings_per_side: tuple[int, int] = (4, 3)       # along east-west sides, along north-south sides
     building_depth_m: tuple[float, float] = (10.0, 14.0)
-    eave_height_m: tuple[float, float] = (9.0, 17.0)
+    eave_height_m: tuple[float, float] = (9.0, 15.0)
     setback_m: float = Field(1.5, ge=0)                # max house-edge step
-    gable_probability: float = Field(0.5, ge=0, le=1)
+    gable_probability: float = Field(0.4, ge=0, le=1)
     roof_pitch_deg: tuple[float, float] = (30.0, 45.0)
     slope_percent: tuple[float, float] = (1.5, -0.8)   # terrain slope east, north
     effects: WorldEffects = WorldEffects(parked_cars=5, curb_height_m=0.0, sidewalk_width_m=0.0,
@@ -130,8 +130,8 @@ class PlatformConfig(_Frozen):
     bump_time_s: tuple[float, float] = (8.3, 8.7)        # car: bump (vertical jolt + pitch)
     bump_height_m: float = 0.03
     bump_pitch_deg: float = 0.8
-    altitude_m: tuple[float, float] = (6.0, 11.0)        # drone: min/max height above the yard
-    yard_inset_m: float = Field(9.0, gt=0)               # drone: distance of the loop from the walls
+    altitude_m: tuple[float, float] = (5.0, 9.0)         # drone: min/max height above the yard
+    yard_inset_m: float = Field(5.0, gt=0)               # drone: distance of the loop from the walls
     heading_amplitude_deg: float = Field(40.0, ge=0)     # drone: heading deviation from the track
     waypoints: tuple[tuple[float, float], ...] = ()      # citygml world: project-CRS x, y of the route
 
