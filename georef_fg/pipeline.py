@@ -16,6 +16,7 @@ import logging
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -91,10 +92,21 @@ def _progress_bar(enabled: bool, total: int, desc: str) -> Iterator[Any]:
 
 
 # ------------------------------------------------------------------------------------------------- sources
+def _simulator_fingerprint() -> bytes:
+    """Hash of the simulator's and the dataset writer's source: a changed simulator invalidates the cache."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256(georef_fg.__version__.encode())
+    for p in sorted((root / "sim").glob("*.py")) + [root / "io" / "dataset.py"]:
+        if p.is_file():
+            h.update(p.name.encode() + p.read_bytes())
+    return h.digest()
+
+
 def scenario_cache_key(scenario_path: Path, seed: int | None, epochs: int | None) -> str:
-    """Content hash of the scenario file + seed + epochs (a changed scenario is simulated again)."""
+    """Hash of the scenario file's content + seed + epochs + the simulator's source code."""
     h = hashlib.sha256(Path(scenario_path).read_bytes())
-    h.update(f"|seed={seed}|epochs={epochs}|v={georef_fg.__version__}".encode())
+    h.update(f"|seed={seed}|epochs={epochs}|".encode())
+    h.update(_simulator_fingerprint())
     return h.hexdigest()[:16]
 
 
@@ -116,16 +128,22 @@ def simulate_cached(scenario_path: Path, cache_root: Path, epochs: int | None = 
         log.info("reusing simulated dataset %s", target)
         return target
     cache_root.mkdir(parents=True, exist_ok=True)
-    tmp = cache_root / f".{target.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    # a unique temporary folder: concurrent runs of the same scenario do not clobber each other
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=cache_root))
     log.info("simulating %s (seed %s, epochs %s) into %s", scenario_path, seed, epochs, target)
-    written = Path(simulate(Path(scenario_path), tmp, seed=seed, epochs=epochs, progress=progress))
-    if written.resolve() != tmp.resolve():  # simulate() may write into a subfolder
-        tmp = written
-    if target.exists():
-        shutil.rmtree(target)
-    tmp.rename(target)
+    try:
+        written = Path(simulate(Path(scenario_path), tmp, seed=seed, epochs=epochs, progress=progress))
+        if (target / "dataset.toml").is_file():  # another run finished the same dataset meanwhile
+            return target
+        if target.exists():
+            shutil.rmtree(target)
+        if written.resolve() == tmp.resolve():
+            written.rename(target)
+        else:  # simulate() wrote into a subfolder of tmp
+            shutil.move(str(written), target)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
     return target
 
 
@@ -247,6 +265,7 @@ def prepare_epochs(dataset: Any, cfg: EstimationConfig, epochs: int | None = Non
 # ------------------------------------------------------------------------------------------- components
 def get_assigner(dataset: Any, cfg: EstimationConfig) -> Assigner:
     """The points -> planes assigner on the dataset's building model and DTM."""
+    import georef_fg._o3d  # noqa: F401 - load open3d here, not inside the first timed estimator epoch
     from georef_fg.objectspace.assignment import PlaneAssigner
 
     return PlaneAssigner(dataset.model, dataset.dtm, cfg.assignment, cfg.measurement, cfg.constraints.facades)
@@ -394,19 +413,59 @@ def _frame_dict(frame: Any) -> dict[str, Any] | None:
     return to_dict() if callable(to_dict) else None
 
 
-def _describe(dataset_path: Path | None, dataset: Any) -> dict[str, Any]:
-    """Table 5.1 statistics of the dataset (describe_dataset); a failure is logged, not fatal."""
-    info: dict[str, Any] = {"name": getattr(dataset, "name", None)}
-    if dataset_path is None:
-        return info
-    try:
-        from georef_fg.io.dataset import describe_dataset
+def dataset_statistics(dataset: Any, epochs: Sequence[Epoch], pre: PreprocessStats, cfg: EstimationConfig
+                       ) -> dict[str, Any]:
+    """Table 5.1 statistics of the epochs used (the keys of io.dataset.describe_dataset), computed from the
+    loaded dataset and the preprocessing, without reading the scans a second time."""
+    track, source = None, "none"
+    for attr, label in (("truth", "truth"), ("reference", "reference"), ("pose_info", "pose_information")):
+        tr = getattr(dataset, attr, None)
+        if tr is not None and len(tr.times_s) > 1:
+            xyz = np.asarray(tr.t if hasattr(tr, "t") else tr.xyz, float)
+            t_end = epochs[-1].time_s + 1e-9
+            track, source = xyz[np.asarray(tr.times_s) <= t_end], label
+            break
+    types: dict[str, int] = {}
+    for sc in dataset.scanners:
+        key = getattr(sc, "type", "") or sc.name
+        types[key] = types.get(key, 0) + 1
+    frame = dataset.frame
+    model, dtm = getattr(dataset, "model", None), getattr(dataset, "dtm", None)
+    pose = getattr(dataset, "pose_info", None)
+    return {
+        "name": getattr(dataset, "name", None),
+        "platform": getattr(dataset, "platform", ""),
+        "scanners": ", ".join(f"{n} x {t}" for t, n in types.items()),
+        "scanner_names": [sc.name for sc in dataset.scanners],
+        "epochs": len(epochs),
+        "rate_hz": getattr(dataset, "rate_hz", None),
+        "duration_s": float(epochs[-1].time_s - epochs[0].time_s),
+        "trajectory_length_m": (float(np.linalg.norm(np.diff(track, axis=0), axis=1).sum())
+                                if track is not None and len(track) > 1 else None),
+        "trajectory_source": source,
+        "captured_points_median": pre.median_points_captured,
+        "subsampled_points_median": pre.median_points_subsampled,
+        "voxel_m": cfg.assignment.voxel_size_m,
+        "pose_information": None if pose is None else getattr(pose, "kind", None),
+        "reference": None if getattr(dataset, "reference", None) is None else "laser_tracker",
+        "crs": (_frame_dict(frame) or {}).get("crs"),
+        "origin": None if getattr(frame, "origin", None) is None else [float(v) for v in frame.origin],
+        "model_facades": None if model is None else len(model.facades),
+        "dtm_nodes": None if dtm is None else list(np.shape(dtm.heights)),
+    }
 
-        info.update(describe_dataset(dataset_path))
-    except (GeorefError, ImportError, OSError, ValueError) as e:
-        log.warning("dataset statistics unavailable: %s", e)
-        info["error"] = str(e)
-    return info
+
+def _assigned_statistics(summary: dict[str, Any], preferred: str = "iekf") -> dict[str, Any]:
+    """Assigned points (median per epoch) and distinct facades of the IEKF (else the first estimator with
+    points): the 'assigned' rows of Table 5.1."""
+    est = summary["estimators"]
+    names = [preferred] + [n for n in est if n != preferred]
+    for n in names:
+        e = est.get(n) or {}
+        if e.get("median_assigned_points"):
+            return {"assigned_points_median": e["median_assigned_points"],
+                    "assigned_facades_distinct": e.get("distinct_facades"), "assigned_by": n}
+    return {}
 
 
 def _fingerprint(cfg: EstimationConfig, dataset_path: Path | None, epochs: int | None) -> str:
@@ -428,6 +487,15 @@ def _write_auxiliary(out_dir: Path, dataset: Any) -> None:
                                    np.asarray(frame.to_project(np.asarray(truth.t, float)), float),
                                    np.asarray(truth.theta, float), None)
         rio.write_trajectory_csv(out_dir / "truth.csv", tab)
+
+
+def _remove_previous_results(out_dir: Path) -> None:
+    """A fresh run replaces the previous one: remove its trajectories, covariances and checkpoints (only files
+    of our own naming patterns), so that no stale estimator is evaluated or plotted."""
+    for pattern in ("trajectory_*.csv", "trajectory_*.tum", "covariance_*.npy", f"{CHECKPOINT_DIR}/*.json",
+                    "truth.csv", "reference.csv"):
+        for p in out_dir.glob(pattern):
+            p.unlink(missing_ok=True)
 
 
 # --------------------------------------------------------------------------------------------------- run
@@ -464,7 +532,7 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
 
     # 3. the summary skeleton: dataset statistics, resolved config and provenance
     summary: dict[str, Any] = {
-        "dataset": _describe(dataset_path, dataset),
+        "dataset": dataset_statistics(dataset, epoch_list, pre, cfg),
         "config": {
             "estimation": cfg.model_dump(mode="json"),
             "estimators": [e if isinstance(e, str) else e.name for e in names_or_est],
@@ -487,6 +555,8 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
                        "dropped_nonfinite_points": pre.dropped_nonfinite},
         "estimators": {},
     }
+    if not resume:
+        _remove_previous_results(out_dir)
     _write_auxiliary(out_dir, dataset)
     ckpt_dir = out_dir / CHECKPOINT_DIR
     results: dict[str, EstimationResult] = {}
@@ -541,6 +611,7 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
             record(name + SMOOTHED_SUFFIX, smoothed, wall)
 
     # 6. evaluation from the written files (the same path as `georef-fg evaluate`)
+    summary["dataset"].update(_assigned_statistics(summary))
     rio.write_summary(out_dir, summary)
     from georef_fg.evaluation.summary import evaluate_results_dir
 

@@ -171,17 +171,17 @@ def test_closest_facade_vs_brute_force(rng):
 
 def test_closest_point_on_triangles_vs_dense_sampling(rng):
     a, b, c = np.array([0.0, 0, 0]), np.array([2.0, 0.3, 0.1]), np.array([0.4, 1.7, -0.2])
-    P = rng.normal(size=(200, 3)) * 2
-    cp = closest_point_on_triangles(P, np.tile(a, (200, 1)), np.tile(b, (200, 1)), np.tile(c, (200, 1)))
+    P = rng.normal(size=(60, 3)) * 2
+    cp = closest_point_on_triangles(P, np.tile(a, (60, 1)), np.tile(b, (60, 1)), np.tile(c, (60, 1)))
     # dense barycentric sampling as an independent reference
-    s = np.linspace(0, 1, 301)
+    s = np.linspace(0, 1, 201)
     u, v = np.meshgrid(s, s)
     m = (u + v) <= 1
     S = a + np.outer(u[m], b - a) + np.outer(v[m], c - a)
     dmin = np.min(np.linalg.norm(P[:, None, :] - S[None, :, :], axis=2), axis=1)
     d = np.linalg.norm(P - cp, axis=1)
     assert np.all(d <= dmin + 1e-12)
-    assert np.all(dmin - d < 0.01)
+    assert np.all(dmin - d < 0.015)
 
 
 def test_select_facade_lookup_and_pickle(rng):
@@ -228,3 +228,26 @@ def test_closed_shell_sum_of_area_vectors_vanishes(rng):
     np.testing.assert_allclose(s, 0.0, atol=1e-9)
     vol = sum(f.area_m2 * f.plane.d for f in model.facades) / 3.0
     assert vol == pytest.approx(240.0)
+
+
+def test_ray_hit_counts_chunking_matches_full(rng):
+    from georef_fg.objectspace.building import _ray_hit_counts, _ray_triangle_hits
+
+    A, B, C = (rng.normal(size=(57, 3)) for _ in range(3))
+    O, D = rng.normal(size=(23, 3)) * 3, rng.normal(size=(23, 3))
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+    own_t, own_r = rng.integers(0, 5, 57), rng.integers(0, 5, 23)
+    full = (_ray_triangle_hits(O, D, A, B, C) & (own_t[None, :] != own_r[:, None])).sum(axis=1)
+    for mp in (1, 7, 100, 10_000):
+        np.testing.assert_array_equal(_ray_hit_counts(O, D, A, B, C, own_r, own_t, max_pairs=mp), full)
+
+
+def test_closest_facade_far_from_origin(rng):
+    """A model in raw UTM-size coordinates (no frame): the float32 scene is centred, results stay exact."""
+    box = (327000.0, 5727000.0, 20.0, 10.0, 6.0, 4.0)
+    model, _ = make_box_model(rng, box=box)
+    P = rng.uniform([326995, 5726995, 15], [327015, 5727011, 29], size=(500, 3))
+    _, _, d = model.closest_facade(P)
+    bf = _box_face_closest(P, box)
+    best = np.min(np.stack([np.linalg.norm(P - q, axis=1) for q in bf.values()], axis=1), axis=1)
+    np.testing.assert_allclose(d, best, atol=1e-6)

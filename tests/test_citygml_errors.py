@@ -254,3 +254,14 @@ def test_cityjson_not_cityjson_truncated_nocrs_nan(tmp_path):
     d["vertices"][2] = [float("nan"), 0, 0]
     p = write(tmp_path, "nan.city.json", json.dumps(d))  # json.dumps writes NaN, which Python's json reads
     assert_one_line_error(run_cli(p), p, "NaN or infinite")
+
+
+def test_cityjson_malformed_semantics(tmp_path):
+    d = cityjson_doc()
+    d["CityObjects"]["B1"]["geometry"][0]["semantics"]["values"] = [[0, 1]]   # fewer values than surfaces
+    p = write(tmp_path, "sem.city.json", json.dumps(d))
+    assert_one_line_error(run_cli(p), p, "malformed geometry")
+    d = cityjson_doc()
+    d["CityObjects"]["B1"]["geometry"][0]["semantics"]["values"] = [[0, 1, 7, 2, 2, 2]]
+    p = write(tmp_path, "sem2.city.json", json.dumps(d))
+    assert_one_line_error(run_cli(p), p, "semantics index 7 out of range")

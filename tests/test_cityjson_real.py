@@ -29,9 +29,16 @@ def _semantic_counts(doc, lod_pick):
     return c
 
 
+@pytest.fixture(scope="module")
+def zurich(data_dir):
+    return read_cityjson(data_dir / ZURICH)
+
+
 @pytest.mark.data
-def test_zurich(data_dir):
-    info = describe_building_model(data_dir / ZURICH)
+def test_zurich(data_dir, zurich):
+    from georef_fg.io.model_stats import model_statistics
+
+    info = model_statistics(zurich)
     assert info["format"] == "CityJSON" and info["version"] == "1.1" and info["crs"] == "EPSG:2056"
     assert info["buildings"] == 49 and info["building_parts"] == 161
     assert info["surfaces"] == {"wall": 1340, "roof": 644, "ground": 54, "closure": 0, "other": 0}
@@ -50,8 +57,8 @@ def test_zurich(data_dir):
 
 
 @pytest.mark.data
-def test_zurich_orientation_and_parts(data_dir):
-    m = read_cityjson(data_dir / ZURICH)
+def test_zurich_orientation_and_parts(data_dir, zurich):
+    m = zurich
     # CityJSON rings are counter-clockwise seen from outside; the outward test agrees for every polygon
     assert all(ring_area_vector(f.polygon) @ f.plane.n > 0 for f in m.facades)
     assert all(f.plane.n[2] > 0 for f in m.facades if f.kind == "roof")

@@ -420,3 +420,18 @@ def test_bad_text_dtms(tmp_path):
         describe_dtm(trixi)
     for p in (nan, empty, trixi):
         _assert_one_line_error(_inspect(p), p)
+
+
+def test_closed_form_smallest_eigenvector_vs_eigh(rng):
+    from georef_fg.objectspace.dtm import _smallest_eigenvector
+
+    Q = rng.normal(size=(500, 4, 3)) * [1.0, 1.0, 0.05]
+    Q[:100, :, 2] = Q[:100, :, :2] @ [0.3, -0.2]  # exactly planar cells (smallest eigenvalue 0)
+    C = np.einsum("mki,mkj->mij", Q - Q.mean(1, keepdims=True), Q - Q.mean(1, keepdims=True))
+    n = _smallest_eigenvector(C)
+    _, vecs = np.linalg.eigh(C)
+    ref = vecs[:, :, 0]
+    assert np.allclose(np.abs(np.einsum("mi,mi->m", n, ref)), 1.0, atol=1e-10)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    # isotropic and zero matrices fall back without NaN
+    assert np.all(np.isfinite(_smallest_eigenvector(np.array([np.eye(3), np.zeros((3, 3))]))))

@@ -188,6 +188,12 @@ def test_run_writes_results_and_evaluates_closed_form(tmp_path):
     assert lkf["nees"]["mean"] == pytest.approx(OFFSET @ OFFSET / 0.05 ** 2, rel=1e-3)
     assert s["estimators"]["isam2"]["diagnostics"] == {"relinearized": 3}
     assert s["estimators"]["pose"]["runtime_s"] == 0 and s["estimators"]["pose"]["realtime_factor"] is None
+    d = s["dataset"]
+    assert d["epochs"] == K and d["captured_points_median"] == 400 and d["rate_hz"] == RATE
+    assert d["scanners"] == "1 x a, 1 x b"
+    assert d["trajectory_source"] == "truth"
+    assert d["trajectory_length_m"] == pytest.approx(np.hypot(0.2, 1.8) * (K - 1) / RATE, rel=1e-9)
+    assert d["assigned_points_median"] == 7 and d["assigned_facades_distinct"] == 2
     cfg = s["config"]
     assert cfg["dataset_path"] == str((tmp_path / "ds").resolve())
     assert cfg["seed"] == 5 and cfg["frame"]["crs"] == "EPSG:25832+7837"
@@ -264,3 +270,44 @@ def test_scenario_cache_key_changes_with_content_seed_and_epochs(tmp_path):
     assert len({k, scenario_cache_key(p, 2, 100), scenario_cache_key(p, 1, None)}) == 3
     p.write_text("name = 'b'\n")
     assert scenario_cache_key(p, 1, 100) != k
+
+
+def test_simulate_cached_reuses_and_never_keeps_a_half_dataset(tmp_path, monkeypatch):
+    import georef_fg.sim.config as sim_config
+    import georef_fg.sim.scenarios as sim_scenarios
+    from georef_fg.pipeline import simulate_cached
+
+    calls = []
+
+    def fake_simulate(path, out, seed=None, epochs=None, progress=True):
+        calls.append((seed, epochs))
+        (Path(out) / "scans").mkdir(parents=True, exist_ok=True)
+        if seed == 13:
+            raise RuntimeError("killed")
+        (Path(out) / "dataset.toml").write_text("name = 'x'\n")
+        return Path(out)
+
+    monkeypatch.setattr(sim_scenarios, "simulate", fake_simulate)
+    monkeypatch.setattr(sim_config, "load_scenario", lambda p: SimpleNamespace(seed=7))
+    sc = tmp_path / "s.toml"
+    sc.write_text("x = 1\n")
+    cache = tmp_path / ".cache"
+    a = simulate_cached(sc, cache, epochs=10)
+    b = simulate_cached(sc, cache, epochs=10)
+    assert a == b and (a / "dataset.toml").is_file() and calls == [(7, 10)]
+    simulate_cached(sc, cache, epochs=20)
+    assert calls[-1] == (7, 20)
+    with pytest.raises(RuntimeError):
+        simulate_cached(sc, cache, epochs=10, seed=13)
+    assert sorted(p.name for p in cache.iterdir()) == sorted([a.name, simulate_cached(sc, cache, 20).name])
+
+
+def test_a_fresh_run_removes_stale_estimators(tmp_path):
+    ds = make_dataset(tmp_path)
+    out = tmp_path / "r"
+    run(ds, EstimationConfig(), [OracleEstimator("lkf", ds), OracleEstimator("iekf", ds)], out,
+        assigner=FakeAssigner())
+    s = run(ds, EstimationConfig(), [OracleEstimator("lkf", ds)], out, assigner=FakeAssigner()).summary
+    assert set(s["estimators"]) == {"pose", "lkf"}
+    assert rio.list_trajectories(out) == ["lkf", "pose"]
+    assert not (out / "covariance_iekf.npy").exists()

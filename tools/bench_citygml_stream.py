@@ -4,12 +4,13 @@
 The synthetic file replicates the cityObjectMembers of a real tile (default: the NRW LoD2 tile of
 ../shared/data) N times, each copy with unique gml:ids and xlink:hrefs (suffix `_cK`) and shifted by K km in
 x, until the requested size is reached. Each measurement runs `read_citygml` in a fresh child process and
-takes its peak RSS from `resource.getrusage(RUSAGE_CHILDREN)` (Linux: ru_maxrss in KiB).
+reports its own peak RSS (`resource.getrusage(RUSAGE_SELF).ru_maxrss`, Linux: KiB) at its end.
 
     .venv/bin/python tools/bench_citygml_stream.py [--size-mb 200] [--source FILE] [--json OUT.json]
 
-Prints a table (file size, buildings, polygons, read time, peak RSS) for the original tile and the synthetic
-file and writes the numbers as JSON. The synthetic file is written to a temporary folder and deleted.
+Prints a table (file size, buildings, polygons, read time, peak RSS) for the original tile, the synthetic file
+parsed only (`scan_citygml`: the streaming XML pass) and read into a BuildingModel (`read_citygml`), and writes
+the numbers as JSON. The synthetic file is written to a temporary folder and deleted.
 """
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ import argparse
 import json
 import os
 import re
-import resource
 import subprocess
 import sys
 import tempfile
@@ -29,11 +29,16 @@ DEFAULT_SOURCE = Path(__file__).resolve().parents[1].parent / "shared" / "data" 
 
 _CHILD = r"""
 import json, resource, sys, time
-from georef_fg.io.citygml import read_citygml
+from georef_fg.io.citygml import read_citygml, scan_citygml
 t0 = time.perf_counter()
-m = read_citygml(sys.argv[1])
+if sys.argv[2] == "scan":   # parse only: raw polygons in the project CRS, no facades/mesh
+    s = scan_citygml(sys.argv[1])
+    nb, npart, npoly = len(s.buildings), s.n_building_parts, len(s.polygons)
+else:
+    m = read_citygml(sys.argv[1])
+    nb, npart, npoly = m.n_buildings, m.n_building_parts, len(m.facades)
 dt = time.perf_counter() - t0
-print(json.dumps({"buildings": m.n_buildings, "building_parts": m.n_building_parts, "polygons": len(m.facades),
+print(json.dumps({"buildings": nb, "building_parts": npart, "polygons": npoly,
                   "read_s": dt, "self_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
@@ -71,20 +76,19 @@ def make_synthetic(source: Path, out: Path, size_mb: float) -> int:
     return n
 
 
-def measure(path: Path) -> dict:
-    """Read `path` in a child process; peak RSS of that child (MiB) and its own report."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+def measure(path: Path, mode: str = "read") -> dict:
+    """Read (mode "read": read_citygml, "scan": scan_citygml only) `path` in a child process; peak RSS of that
+    child (MiB, ru_maxrss of the child itself) and its report."""
     t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-c", _CHILD, str(path)], capture_output=True, text=True,
+    res = subprocess.run([sys.executable, "-c", _CHILD, str(path), mode], capture_output=True, text=True,
                          env={**os.environ, "PROJ_NETWORK": "OFF"})
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise SystemExit(f"reader failed on {path}:\n{res.stderr}")
-    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     info = json.loads(res.stdout.strip().splitlines()[-1])
     info["child_wall_s"] = wall
-    # RUSAGE_CHILDREN holds the max over all children so far: valid for increasing sizes, cross-check self
-    info["peak_rss_mb"] = max(after, before) / 1024 if after > before else info["self_maxrss_mb"]
+    info["peak_rss_mb"] = info.pop("self_maxrss_mb")   # measured at the end of the child = its peak
+    info["mode"] = mode
     info["file_mb"] = path.stat().st_size / 1e6
     return info
 
@@ -106,10 +110,11 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         copies = make_synthetic(a.source, synth, a.size_mb)
         t_make = time.perf_counter() - t0
+        rows.append({"file": f"synthetic ({copies} copies), parse", **measure(synth, "scan")})
         rows.append({"file": f"synthetic ({copies} copies)", **measure(synth)})
-    print(f"{'file':32s} {'MB':>8s} {'buildings':>9s} {'polygons':>9s} {'read s':>8s} {'peak RSS MiB':>12s}")
+    print(f"{'file':40s} {'MB':>8s} {'buildings':>9s} {'polygons':>9s} {'read s':>8s} {'peak RSS MiB':>12s}")
     for r in rows:
-        print(f"{r['file']:32s} {r['file_mb']:8.1f} {r['buildings']:9d} {r['polygons']:9d} {r['read_s']:8.1f} "
+        print(f"{r['file']:40s} {r['file_mb']:8.1f} {r['buildings']:9d} {r['polygons']:9d} {r['read_s']:8.1f} "
               f"{r['peak_rss_mb']:12.0f}")
     ok = rows[-1]["peak_rss_mb"] < 1024
     print(f"synthetic file written in {t_make:.1f} s; peak RSS {'<' if ok else '>='} 1 GiB")

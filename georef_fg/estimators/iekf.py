@@ -7,9 +7,11 @@ with the predicted pose and its 6x6 covariance (ctx.assigner); then the iterated
     S = B Sigma_ll B^T = sigma_i^2 (isotropic point noise, |n| = 1),
     w_m = h(x_m, l) + A_m (x^- - x_m)          (h is affine in l, so h(x_m, l_m) + B (l - l_m) = h(x_m, l)),
     x_{m+1} = x^- - P+ A^T S^-1 w_m,  P+ = (P^-^-1 + A^T S^-1 A)^-1   (information form, Woodbury),
-with the pose information stacked as explicit rows z = [t, theta] + e (wrapped angle residual). The information
-form is evaluated as P+ = L (I + L^T J L)^-1 L^T with P^- = L L^T and J = A^T S^-1 A, which never inverts P^-
-(P^- is nearly singular once constraint planes are projected) and costs O(n u^2) for n points, u states.
+with the pose information stacked as explicit rows z = [t, theta] + e (wrapped angle residual). The iterates use
+the push-through form x_{m+1} = x^- - P^-_{:,o} (I + J_oo P^-_oo)^-1 (...) over the observed components o (a 6x6
+solve without planes); the posterior is formed once per epoch as P+ = L (I + L^T J L)^-1 L^T with P^- = L L^T and
+J = A^T S^-1 A: P^- is never inverted (it is nearly singular once constraint planes are projected), and the cost
+is O(n u^2) for n points, u states.
 
 Constraint facades (Assignment.plane_kind == "constraint"): a plane state [n_c, d_c] is appended when first seen,
 initialised by a least-squares plane through that epoch's points in the world frame (predicted pose); its

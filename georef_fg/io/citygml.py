@@ -114,12 +114,12 @@ def _coords(el: Any, dim: int, state: _State, where: str) -> np.ndarray:
         if n == "posList":
             sd = c.get("srsDimension") or c.get("dimension")
             if sd is not None:
-                d = int(sd)
+                d = _int_attr(sd, state, where)
             vals.extend(_floats(c.text, state, where))
         elif n == "pos":
             sd = c.get("srsDimension")
             if sd is not None:
-                d = int(sd)
+                d = _int_attr(sd, state, where)
             vals.extend(_floats(c.text, state, where))
         elif n == "coordinates":
             text = (c.text or "").replace(",", " ")
@@ -135,6 +135,13 @@ def _coords(el: Any, dim: int, state: _State, where: str) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise ModelFileError(f"{where}: NaN or infinite coordinates", state.path)
     return a
+
+
+def _int_attr(v: str, state: _State, where: str) -> int:
+    try:
+        return int(v)
+    except ValueError:
+        raise ModelFileError(f"{where}: bad srsDimension {v!r}", state.path) from None
 
 
 def _floats(text: str | None, state: _State, where: str) -> list[float]:
@@ -195,7 +202,7 @@ def _parse_building(bldg: Any, state: _State, polys: list[_RawPolygon], surfaces
             if srs:
                 state.srs.add(srs)
             sd = c.get("srsDimension")
-            cdim = int(sd) if sd is not None and name not in ("posList", "pos") else dim
+            cdim = _int_attr(sd, state, bid) if sd is not None and name not in ("posList", "pos") else dim
             href = c.get(XLINK_HREF)
             if href is not None and len(c) == 0:
                 state.hrefs.append((href, kind, bid))
@@ -254,7 +261,8 @@ def _dedupe_key(a: np.ndarray) -> tuple:
 def _check_root(path: Path) -> str:
     """Version ('1.0', '2.0', '3.0', '?') from the root element; ModelFileError if this is not CityGML."""
     try:
-        for _, el in etree.iterparse(str(path), events=("start",), huge_tree=True):
+        for _, el in etree.iterparse(str(path), events=("start",), huge_tree=True,
+                                      resolve_entities=False, no_network=True):
             ns = el.tag.split("}")[0].lstrip("{") if el.tag.startswith("{") else ""
             nsmap_values = " ".join(v for v in (el.nsmap or {}).values() if v)
             if "citygml" not in ns and "citygml" not in nsmap_values:
@@ -300,7 +308,8 @@ def scan_citygml(path: str | Path, aoi: Sequence[float] | None = None, lod: int 
     tags = ("{*}Building", "{*}Envelope", "{*}cityObjectMember", "{*}featureMember", "{*}member",
             "{*}featureMembers", "{*}appearanceMember")
     try:
-        ctx = etree.iterparse(str(path), events=("end",), tag=tags, huge_tree=True, remove_comments=True)
+        ctx = etree.iterparse(str(path), events=("end",), tag=tags, huge_tree=True, remove_comments=True,
+                              resolve_entities=False, no_network=True)
         for _, el in ctx:
             name = _local(el)
             if name == "Building":
@@ -452,7 +461,8 @@ def model_from_raw(polys: list[Any], *, path: Path, crs: Any, frame: Any, fmt: s
     else:
         splits = []
     facades, surface_ids = [], []
-    used: set[str] = set()
+    used: set[str] = {p.id for p in polys if p.id is not None}   # generated ids avoid every real one
+    seen: set[str] = set()
     n_nonplanar, n_degenerate, worst = 0, 0, 0.0
     k = 0
     for i, p in enumerate(polys):
@@ -460,12 +470,14 @@ def model_from_raw(polys: list[Any], *, path: Path, crs: Any, frame: Any, fmt: s
         holes = splits[k + 1:k + 1 + len(p.holes)]
         k += 1 + len(p.holes)
         fid = p.id
-        if fid is None or fid in used:
+        if fid is None or fid in seen:
             base = f"{p.surface_id or p.owner}_poly"
             j = 0
             while f"{base}{j}" in used:
                 j += 1
             fid = f"{base}{j}"
+            used.add(fid)
+        seen.add(fid)
         kind = p.kind or "other"
         try:
             f = facade_from_rings(fid, kind, p.owner, ext, holes)
@@ -478,7 +490,6 @@ def model_from_raw(polys: list[Any], *, path: Path, crs: Any, frame: Any, fmt: s
             n_nonplanar += 1
             worst = max(worst, f.planarity_residual_m)
             continue
-        used.add(fid)
         facades.append(f)
         surface_ids.append(p.surface_id or fid)
     if n_nonplanar:

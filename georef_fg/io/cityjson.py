@@ -168,7 +168,8 @@ def read_cityjson(path: str | Path, crs: Any = None, frame: Any = None, lod: Any
     if not np.all(np.isfinite(V)):
         raise ModelFileError("NaN or infinite vertex coordinates", path)
     nV = len(V)
-    ref = (doc.get("metadata") or {}).get("referenceSystem")
+    md = doc.get("metadata")
+    ref = md.get("referenceSystem") if isinstance(md, dict) else None
     srs = crs_from_reference_system(ref)
     file_crs = resolve_file_crs({srs} if srs else set(), crs, path, "no metadata.referenceSystem in the file")
 
@@ -188,6 +189,8 @@ def read_cityjson(path: str | Path, crs: Any = None, frame: Any = None, lod: Any
         return V[a]
 
     for oid, o in cos.items():
+        if not isinstance(o, dict):
+            raise ModelFileError(f"CityObject {oid!r} is not a JSON object", path)
         otype = o.get("type")
         if otype not in _OBJECT_TYPES:
             continue
@@ -200,45 +203,56 @@ def read_cityjson(path: str | Path, crs: Any = None, frame: Any = None, lod: Any
                 parts[oid] = par[0]
         if aoi is not None and not _object_in_aoi(o, V, aoi):
             continue
-        for gi, g in enumerate(_choose_geometries(o.get("geometry", []) or [], lod)):
-            used_lods.add(str(g.get("lod")))
-            gtype = g.get("type")
-            b = g.get("boundaries", [])
-            sem = g.get("semantics") or {}
-            surfs = sem.get("surfaces") or []
-            values = sem.get("values")
-            sem_kinds = [SEMANTIC_KINDS.get(s.get("type"), "other") for s in surfs]
-            for k in sem_kinds:
-                counts[k] += 1
-            if gtype in ("MultiSurface", "CompositeSurface"):
-                shells = [(b, values)]
-            elif gtype == "Solid":
-                shells = [(sh, None if values is None else values[i]) for i, sh in enumerate(b)]
-            elif gtype in ("MultiSolid", "CompositeSolid"):
-                shells = [(sh, None if values is None else values[si][i])
-                          for si, solid in enumerate(b) for i, sh in enumerate(solid)]
-            else:
-                log.debug("%s: %s geometry of %s ignored", path, gtype, oid)
-                continue
-            k = 0
-            for si, (shell, vals) in enumerate(shells):
-                for pi, surface in enumerate(shell):
-                    where = f"object {oid} geometry {gi} surface {pi}"
-                    if not surface:
-                        continue
-                    sidx = None if vals is None else vals[pi]
-                    kind = sem_kinds[sidx] if sidx is not None and 0 <= sidx < len(sem_kinds) else None
-                    if sidx is not None and not 0 <= sidx < len(sem_kinds):
-                        raise ModelFileError(f"{where}: semantics index {sidx} out of range", path)
-                    ext = ring(surface[0], where)
-                    holes = [ring(h, where) for h in surface[1:]]
-                    polys.append(_Raw(f"{oid}_g{gi}_{k}", kind,
-                                      None if sidx is None else f"{oid}_g{gi}_sem{sidx}", oid, ext, holes))
-                    k += 1
+        try:
+            _read_object(oid, o, lod, ring, polys, counts, used_lods, path)
+        except ModelFileError:
+            raise
+        except (IndexError, TypeError, KeyError, ValueError, AttributeError) as exc:
+            raise ModelFileError(f"object {oid}: malformed geometry ({type(exc).__name__}: {exc})", path) from None
     return model_from_raw(polys, path=path, crs=file_crs, frame=frame, fmt="CityJSON", version=version,
                           n_buildings=n_b, n_building_parts=n_p, surface_counts=counts, parts=parts,
                           planarity_tol_m=planarity_tol_m, on_degenerate=on_degenerate,
                           extra_meta={"lods": sorted(used_lods), "srs_name": srs})
+
+
+def _read_object(oid: str, o: dict, lod: Any, ring: Any, polys: list, counts: dict, used_lods: set,
+                 path: Path) -> None:
+    """Polygons of one CityObject's chosen geometries (appended to polys; semantic surfaces counted)."""
+    for gi, g in enumerate(_choose_geometries(o.get("geometry", []) or [], lod)):
+        used_lods.add(str(g.get("lod")))
+        gtype = g.get("type")
+        b = g.get("boundaries", [])
+        sem = g.get("semantics") or {}
+        surfs = sem.get("surfaces") or []
+        values = sem.get("values")
+        sem_kinds = [SEMANTIC_KINDS.get(s.get("type"), "other") for s in surfs]
+        for k in sem_kinds:
+            counts[k] += 1
+        if gtype in ("MultiSurface", "CompositeSurface"):
+            shells = [(b, values)]
+        elif gtype == "Solid":
+            shells = [(sh, None if values is None else values[i]) for i, sh in enumerate(b)]
+        elif gtype in ("MultiSolid", "CompositeSolid"):
+            shells = [(sh, None if values is None else values[si][i])
+                      for si, solid in enumerate(b) for i, sh in enumerate(solid)]
+        else:
+            log.debug("%s: %s geometry of %s ignored", path, gtype, oid)
+            continue
+        k = 0
+        for si, (shell, vals) in enumerate(shells):
+            for pi, surface in enumerate(shell):
+                where = f"object {oid} geometry {gi} surface {pi}"
+                if not surface:
+                    continue
+                sidx = None if vals is None else vals[pi]
+                kind = sem_kinds[sidx] if sidx is not None and 0 <= sidx < len(sem_kinds) else None
+                if sidx is not None and not 0 <= sidx < len(sem_kinds):
+                    raise ModelFileError(f"{where}: semantics index {sidx} out of range", path)
+                ext = ring(surface[0], where)
+                holes = [ring(h, where) for h in surface[1:]]
+                polys.append(_Raw(f"{oid}_g{gi}_{k}", kind,
+                                  None if sidx is None else f"{oid}_g{gi}_sem{sidx}", oid, ext, holes))
+                k += 1
 
 
 def _object_in_aoi(o: dict, V: np.ndarray, aoi: Any) -> bool:

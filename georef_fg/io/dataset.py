@@ -411,8 +411,7 @@ def describe_dataset(path: str | Path, plot_dir: str | Path | None = None, voxel
         captured.append(len(ep.points_s))
         if len(ep.points_s):
             pb = _to_body(ep, ds.scanners)
-            keys = np.floor(pb / voxel_m).astype(np.int64)
-            sub.append(len(np.unique(keys, axis=0)))
+            sub.append(_occupied_voxels(pb, voxel_m))
         else:
             sub.append(0)
         if ep.index == mid:
@@ -442,6 +441,15 @@ def describe_dataset(path: str | Path, plot_dir: str | Path | None = None, voxel
     if plot_dir is not None:
         out["plots"] = [str(q) for q in plot_dataset(ds, Path(plot_dir), mid_epoch)]
     return out
+
+
+def _occupied_voxels(p: FloatArray, voxel_m: float) -> int:
+    """Number of occupied voxels of a grid anchored at the origin (same grid as objectspace.subsample)."""
+    keys = np.floor(p / voxel_m).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    return int(len(np.unique(flat)))
 
 
 def _to_body(ep: RawEpoch, scanners: list[ScannerCalibration]) -> FloatArray:

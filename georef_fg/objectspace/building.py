@@ -151,6 +151,28 @@ def _ray_triangle_hits(orig: FloatArray, dirs: FloatArray, A: FloatArray, B: Flo
     return ok & (uu >= 0) & (vv >= 0) & (uu + vv <= 1) & (t > 1e-6)
 
 
+def _ray_hit_counts(orig: FloatArray, dirs: FloatArray, A: FloatArray, B: FloatArray, C: FloatArray,
+                    ray_owner: np.ndarray | None = None, tri_owner: np.ndarray | None = None,
+                    max_pairs: int = 1_000_000) -> np.ndarray:
+    """(R,) number of triangles each ray crosses (excluding triangles of the ray's own facade), in chunks of
+    at most `max_pairs` ray-triangle pairs so memory stays bounded for large buildings."""
+    R, T = len(orig), len(A)
+    out = np.zeros(R, dtype=np.int64)
+    if R == 0 or T == 0:
+        return out
+    step_t = min(T, max_pairs)
+    step_r = max(1, max_pairs // step_t)
+    for r0 in range(0, R, step_r):
+        r1 = min(R, r0 + step_r)
+        for t0 in range(0, T, step_t):
+            t1 = min(T, t0 + step_t)
+            h = _ray_triangle_hits(orig[r0:r1], dirs[r0:r1], A[t0:t1], B[t0:t1], C[t0:t1])
+            if ray_owner is not None and tri_owner is not None:
+                h &= tri_owner[None, t0:t1] != ray_owner[r0:r1, None]
+            out[r0:r1] += h.sum(axis=1)
+    return out
+
+
 #: Offset (m) of the probe points in front of / behind a facade for the inside test.
 OFFSET_M = 0.05
 
@@ -175,7 +197,7 @@ def orient_outward(facades: list[Facade], meshes: list[tuple[FloatArray, np.ndar
         groups.setdefault(f.building_id, []).append(i)
     for idx in groups.values():
         tris_A, tris_B, tris_C, owner = [], [], [], []
-        origins, normals = {}, {}
+        origins: dict[int, FloatArray] = {}
         for i in idx:
             V, T = meshes[i]
             if len(T) == 0:
@@ -201,9 +223,7 @@ def orient_outward(facades: list[Facade], meshes: list[tuple[FloatArray, np.ndar
                 d = n + tilt
                 rays_o.append(origins[i]); rays_d.append(d / np.linalg.norm(d)); ray_f.append(i)
         O, D, RF = np.array(rays_o), np.array(rays_d), np.array(ray_f)
-        hits = _ray_triangle_hits(O, D, A, B, C)
-        hits &= own[None, :] != RF[:, None]
-        odd = (hits.sum(axis=1) % 2 == 1).reshape(len(todo), 3)
+        odd = (_ray_hit_counts(O, D, A, B, C, RF, own) % 2 == 1).reshape(len(todo), 3)
         vote_b = np.where(odd.sum(axis=1) >= 2, -1, 1)
         # vote A: which side of the facade is inside the building (parity of upward rays from points 5 cm
         # in front of and behind it) -- robust for shells open at the bottom (no ground surfaces)
@@ -215,7 +235,7 @@ def orient_outward(facades: list[Facade], meshes: list[tuple[FloatArray, np.ndar
             pts.extend([origins[i] + OFFSET_M * n, origins[i] - OFFSET_M * n])
         Pq = np.repeat(np.array(pts), 3, axis=0)
         Dq = np.tile(ups, (len(pts), 1))
-        inside = (_ray_triangle_hits(Pq, Dq, A, B, C).sum(axis=1) % 2 == 1).reshape(len(pts), 3).sum(axis=1) >= 2
+        inside = (_ray_hit_counts(Pq, Dq, A, B, C) % 2 == 1).reshape(len(pts), 3).sum(axis=1) >= 2
         inside = inside.reshape(len(todo), 2)
         vote_a = np.where(inside[:, 0] & ~inside[:, 1], -1, np.where(~inside[:, 0] & inside[:, 1], 1, 0))
         for k, i in enumerate(todo):
@@ -419,12 +439,14 @@ class BuildingModel:
                     if len(TF) else np.zeros(0, dtype=bool)
                 T, TF = T[sel], TF[sel]
             if len(T) == 0:
-                self._scenes[key] = (None, T, TF)
+                self._scenes[key] = (None, T, TF, np.zeros(3))
             else:
+                # float32 scene about the mesh centre: sub-mm resolution even for models far from the origin
+                off = np.round(0.5 * (V.min(axis=0) + V.max(axis=0)))
                 scene = o3d.t.geometry.RaycastingScene()
-                scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)),
+                scene.add_triangles(o3d.core.Tensor((V - off).astype(np.float32)),
                                     o3d.core.Tensor(T.astype(np.uint32)))
-                self._scenes[key] = (scene, T, TF)
+                self._scenes[key] = (scene, T, TF, off)
         return self._scenes[key]
 
     def closest_facade(self, points_w: ArrayLike, kinds: Iterable[str] | None = None
@@ -441,14 +463,14 @@ class BuildingModel:
         idx = np.full(n, -1, dtype=np.int64)
         closest = np.full((n, 3), np.nan)
         dist = np.full(n, np.inf)
-        scene, T, TF = self._scene(None if kinds is None else tuple(kinds))
+        scene, T, TF, off = self._scene(None if kinds is None else tuple(kinds))
         ok = np.all(np.isfinite(P), axis=1)
         if scene is None or n == 0 or not ok.any():
             return idx, closest, dist
         from georef_fg._o3d import o3d
 
         Q = P[ok]
-        ans = scene.compute_closest_points(o3d.core.Tensor(Q.astype(np.float32)))
+        ans = scene.compute_closest_points(o3d.core.Tensor((Q - off).astype(np.float32)))
         prim = ans["primitive_ids"].numpy().astype(np.int64)
         V = self.mesh()[0]
         tri = T[prim]

@@ -30,6 +30,35 @@ from georef_fg.conventions import FloatArray
 log = logging.getLogger(__name__)
 
 
+def _smallest_eigenvector(C: FloatArray) -> FloatArray:
+    """(M,3,3) symmetric PSD -> (M,3) unit eigenvectors of the smallest eigenvalue (closed form: Smith's
+    trigonometric eigenvalues, the vector as the largest cross product of two rows of C - lambda I; falls back
+    to numpy.linalg.eigh where that is ill-conditioned). ~10x faster than a batched eigh."""
+    m = np.trace(C, axis1=1, axis2=2) / 3.0
+    K = C - m[:, None, None] * np.eye(3)
+    q = np.linalg.det(K) / 2.0
+    p = np.einsum("mij,mij->m", K, K) / 6.0
+    sp = np.sqrt(np.maximum(p, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(p > 0, q / np.maximum(sp, 1e-300) ** 3, 0.0)
+    phi = np.arccos(np.clip(r, -1.0, 1.0)) / 3.0
+    lam = m + 2.0 * sp * np.cos(phi + 2.0 * np.pi / 3.0)
+    B = C - lam[:, None, None] * np.eye(3)
+    cands = np.stack([np.cross(B[:, 0], B[:, 1]), np.cross(B[:, 0], B[:, 2]), np.cross(B[:, 1], B[:, 2])], axis=1)
+    norms = np.linalg.norm(cands, axis=2)
+    k = np.argmax(norms, axis=1)
+    idx = np.arange(len(C))
+    n = cands[idx, k]
+    best = norms[idx, k]
+    scale = np.einsum("mij,mij->m", C, C)  # |C|_F^2: cross products of rows scale with it
+    weak = ~(best > 1e-10 * np.maximum(scale, 1e-300))
+    n = n / np.where(best > 0, best, 1.0)[:, None]
+    if weak.any():
+        _, vecs = np.linalg.eigh(C[weak])
+        n[weak] = vecs[:, :, 0]
+    return n
+
+
 @dataclass(frozen=True, eq=False)
 class DTM:
     """Regular grid of NODE heights in the world frame.
@@ -273,11 +302,9 @@ class DTM:
         Q = P - centroid[:, None, :]
         C = np.einsum("mki,mkj->mij", Q, Q)
         bad = ~np.all(np.isfinite(C.reshape(len(C), -1)), axis=1)
-        C[bad] = np.eye(3)
-        _, vecs = np.linalg.eigh(C)
-        n = vecs[:, :, 0]
+        C[bad] = np.diag([2.0, 1.0, 0.0])
+        n = _smallest_eigenvector(C)
         n = n * np.where(n[:, 2] < 0, -1.0, 1.0)[:, None]
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
         d = np.einsum("mi,mi->m", n, centroid)
         n[bad] = np.nan
         d[bad] = np.nan

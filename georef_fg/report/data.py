@@ -1,7 +1,9 @@
 """Load a results directory for the report: summary.json, trajectory_<name>.csv, the reference, errors.
 
-Everything here reads files of RESULTS_DIR (ARCHITECTURE.md "Results on disk") and, where the figures need
-the model, DTM, reference or scans, the dataset named by ``summary["config"]["dataset_path"]``.
+Everything here reads files of RESULTS_DIR (ARCHITECTURE.md "Results on disk", georef_fg.io.results):
+summary.json, trajectory_<name>.csv, covariance_<name>.npy, reference.csv, truth.csv; and, where the figures need
+the model, DTM or scans, the dataset named by ``summary["config"]["dataset_path"]`` (loaded on demand).
+Errors and NEES are computed exactly as georef_fg.evaluation does, so the curves end at summary.json's values.
 
 Frames: trajectory CSVs are in project-CRS coordinates (east, north, up; metres) with Euler angles in degrees
 in the world (local ENU) frame; ``Trajectory.local`` gives the positions in the local ENU frame of the dataset.
@@ -10,7 +12,6 @@ Errors against the reference are differences in project-CRS axes (east, north, u
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import math
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from georef_fg.conventions import FloatArray, euler_to_matrix
+from georef_fg.conventions import FloatArray
 from georef_fg.errors import DataError
 
 log = logging.getLogger(__name__)

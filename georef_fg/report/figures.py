@@ -84,6 +84,31 @@ def _plain_log_axis(ax) -> None:
         ax.yaxis.set_minor_formatter(NullFormatter())
 
 
+def is_noisy(v: FloatArray, min_len: int = 400) -> bool:
+    """A long series that is mostly white noise (lag-1 autocorrelation < 0.5): drawn as dots, not as a line,
+    because a line through it becomes a solid band that hides everything else."""
+    x = np.asarray(v, float)
+    x = x[np.isfinite(x)]
+    if x.size < min_len or np.std(x) == 0:
+        return False
+    d = x - x.mean()
+    return bool(np.sum(d[1:] * d[:-1]) / np.sum(d * d) < 0.5)
+
+
+def running_mean(t: FloatArray, v: FloatArray, window_s: float) -> FloatArray:
+    """Centred running mean over window_s (NaN-aware), same length as v."""
+    t = np.asarray(t, float)
+    v = np.asarray(v, float)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    n = max(1, int(round(window_s / dt)))
+    ok = np.isfinite(v)
+    k = np.ones(n)
+    num = np.convolve(np.where(ok, v, 0.0), k, mode="same")
+    den = np.convolve(ok.astype(float), k, mode="same")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / den, np.nan)
+
+
 def _relative_time(times: FloatArray, t0: float | None = None) -> FloatArray:
     t = np.asarray(times, float)
     return t - (t[0] if t0 is None and t.size else (t0 or 0.0))
@@ -146,7 +171,7 @@ def plot_plan_view(path: str | Path, trajectories: Mapping[str, FloatArray], fac
                 label="laser tracker (reflector)")
     if pose_xy is not None and len(pose_xy):
         pxy = np.asarray(pose_xy, float)
-        ax.plot(pxy[:, 0], pxy[:, 1], linestyle="none", marker=".", markersize=2, alpha=0.35,
+        ax.plot(pxy[:, 0], pxy[:, 1], linestyle="none", marker=".", markersize=1.5, alpha=0.25,
                 color=ESTIMATOR_STYLE["pose"]["color"], zorder=3, label="pose information")
     for i, (name, xy) in enumerate(trajectories.items()):
         xy = np.asarray(xy, float)
@@ -161,7 +186,7 @@ def plot_plan_view(path: str | Path, trajectories: Mapping[str, FloatArray], fac
     ax.set_aspect("equal")
     ax.set_xlabel("east [m, local frame]" + (f"  ({origin_label})" if origin_label else ""))
     ax.set_ylabel("north [m, local frame]")
-    ax.set_title(title)
+    fig.suptitle(title)
     ax.grid(True, linewidth=0.3, alpha=0.5)
     handles, labels = ax.get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=min(5, len(labels)), fontsize=8,
@@ -260,9 +285,15 @@ def plot_pose_change(path: str | Path, times_s: FloatArray, positions: FloatArra
     if constant:  # e.g. the pose information: two flat lines would waste half the figure
         fig = Figure(figsize=(9.0, 5.6), layout="constrained")
         axs = fig.subplots(2, 1, sharex=True)
-        for a in range(3):
-            axs[0].plot(t, dpos[:, a], color=AXIS_COLORS[a], linewidth=0.9, label=AXIS_LABELS[a])
-            axs[1].plot(t, dang[:, a], color=AXIS_COLORS[a], linewidth=0.9, label=ANGLE_LABELS[a])
+        for ax, d, labels in ((axs[0], dpos, AXIS_LABELS), (axs[1], dang, ANGLE_LABELS)):
+            for a in range(3):
+                if is_noisy(d[:, a] - running_mean(t, d[:, a], 1.0)) and is_noisy(np.diff(d[:, a])):
+                    ax.plot(t, d[:, a], linestyle="none", marker=".", markersize=1.5, alpha=0.3,
+                            color=AXIS_COLORS[a])
+                    ax.plot(t, running_mean(t, d[:, a], 1.0), color=AXIS_COLORS[a], linewidth=1.3,
+                            label=f"{labels[a]} (1 s mean)")
+                else:
+                    ax.plot(t, d[:, a], color=AXIS_COLORS[a], linewidth=0.9, label=labels[a])
         axs[0].set_ylabel("position change [m]")
         axs[1].set_ylabel("orientation change [°]")
         for ax, lab in zip(axs, "ab"):
@@ -270,8 +301,10 @@ def plot_pose_change(path: str | Path, times_s: FloatArray, positions: FloatArra
             ax.legend(loc="upper right", fontsize=8, ncol=3, framealpha=0.85)
             ax.set_title(f"({lab})", loc="left", fontsize=9)
         axs[-1].set_xlabel("time since first epoch [s]")
-        sig = ", ".join(f"{1000 * v:g} mm" for v in sx[0]) + "; " + ", ".join(f"{v:g}°" for v in se[0])
-        fig.suptitle(f"{name}: pose change since the first epoch (constant σ: {sig})")
+        ps = sorted(set(np.round(sx[0], 6)))
+        os_ = sorted(set(np.round(se[0], 6)))
+        sig = "/".join(f"{v:g}" for v in ps) + " m, " + "/".join(f"{v:g}" for v in os_) + "°"
+        fig.suptitle(f"{name}: pose change since the first epoch (σ constant: {sig})")
         return _save(fig, path)
     fig = Figure(figsize=(9.0, 10.0), layout="constrained")
     axs = fig.subplots(4, 1, sharex=True)
@@ -312,8 +345,14 @@ def plot_reference_deviation(path: str | Path, series: Mapping[str, tuple[FloatA
     for ax, (name, (ts, err)) in zip(axs, series.items()):
         tt = np.asarray(ts, float) - t0
         e = 100.0 * np.asarray(err, float)
+        noisy = any(is_noisy(e[:, a]) for a in range(3))
         for a in range(3):
-            ax.plot(tt, e[:, a], color=AXIS_COLORS[a], linewidth=0.8, label=AXIS_LABELS[a])
+            if noisy:  # dots for the samples, a 1 s running mean on top
+                ax.plot(tt, e[:, a], linestyle="none", marker=".", markersize=1.5, alpha=0.3, color=AXIS_COLORS[a])
+                ax.plot(tt, running_mean(tt, e[:, a], 1.0), color=AXIS_COLORS[a], linewidth=1.4,
+                        label=f"{AXIS_LABELS[a]} (dots: epochs, line: 1 s mean)")
+            else:
+                ax.plot(tt, e[:, a], color=AXIS_COLORS[a], linewidth=0.8, label=AXIS_LABELS[a])
         ax.axhline(0.0, color="black", linewidth=0.5)
         ax.set_ylabel("deviation [cm]")
         ax.set_title(name, loc="left", fontsize=10)
@@ -422,8 +461,12 @@ def plot_nees(path: str | Path, series: Mapping[str, tuple[FloatArray, FloatArra
         v = np.asarray(nees, float)
         fin = np.isfinite(v)
         share = float(np.mean((v[fin] >= lo) & (v[fin] <= hi))) if fin.any() else float("nan")
-        ax.plot(np.asarray(ts, float) - t0, np.clip(v, ylo, yhi), color=style(name, i)["color"],
-                linewidth=0.6)
+        if is_noisy(np.log(np.clip(v, 1e-12, None))):
+            ax.plot(np.asarray(ts, float) - t0, np.clip(v, ylo, yhi), linestyle="none", marker=".",
+                    markersize=1.5, alpha=0.4, color=style(name, i)["color"])
+        else:
+            ax.plot(np.asarray(ts, float) - t0, np.clip(v, ylo, yhi), color=style(name, i)["color"],
+                    linewidth=0.6)
         ax.axhspan(lo, hi, color="#CCCCCC", alpha=0.4, linewidth=0)
         ax.axhline(lo, color="black", linewidth=0.6, linestyle="--")
         ax.axhline(hi, color="black", linewidth=0.6, linestyle="--")

@@ -73,7 +73,7 @@ def format_value(value: Any, scale: float = 1.0, spec: str | None = None) -> str
             return format(int(round(value * scale)), "d")
         if spec:
             return format(value * scale, spec)
-        return format(value, ".6g") if isinstance(value, float) else str(value)
+        return format(value, ".10g") if isinstance(value, float) else str(value)
     if isinstance(value, (list, tuple)):
         return ", ".join(format_value(v) for v in value)
     return str(value)

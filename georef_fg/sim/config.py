@@ -65,7 +65,7 @@ class UrbanCanyonWorld(_Frozen):
     """A straight street with continuous building rows; facades almost all parallel to the street."""
 
     kind: Literal["urban_canyon"] = "urban_canyon"
-    street_azimuth_deg: float = 8.0        # driving direction, clockwise from grid north
+    street_azimuth_deg: float = 8.0        # street direction, clockwise from north (world ENU frame)
     street_width_m: float = Field(17.0, gt=0)   # facade to facade
     slope_percent: float = 1.0             # terrain rises along the street
     cross_slope_percent: float = 0.5
@@ -108,7 +108,7 @@ class CityGMLWorld(_Frozen):
     model_path: str
     aoi_margin_m: float = Field(60.0, gt=0)            # model clipped to the waypoint bbox + margin
     dtm_resolution_m: float = Field(1.0, gt=0)
-    effects: WorldEffects = WorldEffects(parked_cars=8, clutter_objects=10)
+    effects: WorldEffects = WorldEffects(parked_cars=8, clutter_objects=10, terrain_true_resolution_m=0.5)
 
 
 WorldConfig = Annotated[Union[UrbanCanyonWorld, InnerCourtyardWorld, CityGMLWorld], Field(discriminator="kind")]

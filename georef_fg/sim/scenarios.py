@@ -108,6 +108,8 @@ def building_model(world: worlds.World, frame: Any, source: str):
     """World surfaces -> H1's BuildingModel (BuildingParts of jutties recorded in meta['parts'])."""
     from georef_fg.objectspace.building import build_model, facade_from_rings
 
+    if "model" in world.info:          # a real model: written back as read (clipped to the AOI)
+        return world.info["model"]
     facades = [facade_from_rings(s.id, s.kind, s.building_id, s.polygon) for s in world.surfaces]
     parts = {b.id: b.parent_id for b in world.buildings if b.parent_id is not None}
     return build_model(facades, frame=frame, source=source,

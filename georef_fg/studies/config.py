@@ -16,6 +16,8 @@ epochs = 500                                       # optional: shorten every run
 [sweeps]                                           # optional: every combination with every variant
 "estimation.measurement.sigma_ls_model_m" = [0.05, 0.1, 0.2, 0.4]
 ```
+`sweep_mode = "one_at_a_time"` varies one swept key at a time (the others at the scenario's value) instead of
+the full product.
 Dotted keys address the scenario document (`estimation.…`, `simulation.…`); each must name a field the
 scenario model has, and every variant is validated as a whole scenario before anything runs.
 Seeds: realisation r uses `SeedSequence(master_seed).spawn(realisations)[r]` (the same seeds in every
@@ -29,7 +31,7 @@ import itertools
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -46,6 +48,7 @@ class StudySettings(_Frozen):
     master_seed: int = Field(0, ge=0)
     epochs: int | None = Field(None, ge=1)
     description: str = ""
+    sweep_mode: Literal["product", "one_at_a_time"] = "product"
 
 
 class StudyFile(_Frozen):
@@ -156,9 +159,14 @@ def load_study(path: str | Path) -> Study:
                               "'estimation.' or 'simulation.')", p)
     variants = []
     sweep_keys = list(sf.sweeps)
+    if not sweep_keys:
+        combos: list[dict[str, Any]] = [{}]
+    elif st.sweep_mode == "product":
+        combos = [dict(zip(sweep_keys, c)) for c in itertools.product(*[sf.sweeps[k] for k in sweep_keys])]
+    else:
+        combos = [{k: v} for k in sweep_keys for v in sf.sweeps[k]]
     for vname, ov in named.items():
-        for combo in itertools.product(*[sf.sweeps[k] for k in sweep_keys]) if sweep_keys else [()]:
-            swept = dict(zip(sweep_keys, combo))
+        for swept in combos:
             name = vname if not swept else vname + "".join(
                 f"__{k.rsplit('.', 1)[-1]}={_label(v)}" for k, v in swept.items())
             variants.append(Variant(name, {**ov, **swept}, swept))

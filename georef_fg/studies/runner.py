@@ -28,7 +28,6 @@ from georef_fg.studies.config import (Study, load_study, scenario_doc_for, simul
 log = logging.getLogger(__name__)
 
 TASK_FILE = "task.json"
-METRICS = ("rmse_east", "rmse_north", "rmse_up", "rmse_horizontal", "rmse_3d", "nees_share_95", "runtime_s")
 
 
 @dataclass(frozen=True)
