@@ -168,3 +168,35 @@ def test_evaluate_estimate_reference_and_truth_closed_form():
     # epochs outside the reference span are excluded
     m3 = evaluate_estimate(t + 1.0, pos_true + offset, th_true, cov, ref)
     assert m3["reference_epochs"] == int(np.sum(t + 1.0 <= t[-1] + 1e-12))
+
+
+def test_evaluate_estimate_along_cross_on_a_diagonal_track():
+    K = 300
+    t = np.arange(K) * 0.01
+    d = np.array([0.6, 0.8])
+    pos = np.column_stack([d[0] * 2 * t, d[1] * 2 * t, np.zeros(K)])
+    th = np.zeros((K, 3))
+    ref = Reference(t, pos.copy(), np.zeros(3))
+    left = np.array([-d[1], d[0], 0.0])  # to the left of the direction of travel
+    m = evaluate_estimate(t, pos + 0.03 * left + 0.01 * np.r_[d, 0.0], th, None, ref)
+    assert m["along_cross_rmse_m"]["cross"] == pytest.approx(0.03, abs=1e-12)
+    assert m["along_cross_rmse_m"]["along"] == pytest.approx(0.01, abs=1e-12)
+    assert "nees" not in m  # no covariance given
+
+
+def test_summary_table_columns_and_fallbacks():
+    from georef_fg.evaluation.summary import format_summary_table
+
+    s = {"preprocess_s": 1.5, "estimators": {
+        "iekf": {"rmse_m": {"east": 0.0123, "north": 0.02, "up": 0.03, "3d": 0.04}, "runtime_s": 2.0,
+                 "realtime_factor": 12.4, "mean_assigned_points": 350.2, "mean_assigned_planes": 41.0,
+                 "nees_share_95": 0.9},
+        "big": {"truth_rmse_m": {"east": 387.0, "north": 1.0, "up": 2.0, "3d": 400.0}, "runtime_s": 1.0},
+        "smoother": {"error": "not available"}}}
+    lines = format_summary_table(s).splitlines()
+    assert lines[0].split() == ["estimator", "E", "cm", "N", "cm", "U", "cm", "3D", "cm", "runtime", "s",
+                                "RT", "x", "points", "planes", "NEES95"]
+    assert lines[2].split() == ["iekf", "1.23", "2.00", "3.00", "4.00", "2.00", "12.4", "350", "41.0", "0.90"]
+    assert lines[3].split()[:3] == ["big*", "3.9e+04", "100.00"] and len(lines[3]) == len(lines[0]) - 16
+    assert lines[4] == "smoother       failed: not available"
+    assert lines[-1].endswith("1.50 s") and lines[-2].startswith("* no reference")

@@ -85,6 +85,52 @@ def read_or_reject(fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
         return None
 
 
+def read_or_reject_isolated(fn: Callable[..., Any], *args: Any, check: Callable[[Any], None] | None = None,
+                            **kw: Any) -> None:
+    """read_or_reject (+ check of the result) in a forked child, for readers in native code (lazrs, GDAL):
+    an abort or segfault there fails this example instead of killing the test session."""
+    import select
+    import traceback
+
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child: never return into pytest
+        code, msg = 0, b""
+        try:
+            os.close(r)
+            res = read_or_reject(fn, *args, **kw)
+            if check is not None:
+                check(res)
+        except BaseException:  # noqa: BLE001 - report everything to the parent
+            code, msg = 2, traceback.format_exc().encode(errors="replace")
+        try:
+            os.write(w, msg[-20000:])
+        finally:
+            os._exit(code)
+    os.close(w)
+    chunks, t_end = [], DEADLINE_S + 5.0
+    import time
+
+    t0 = time.monotonic()
+    with os.fdopen(r, "rb") as fh:
+        while True:
+            left = t_end - (time.monotonic() - t0)
+            if left <= 0 or not select.select([fh], [], [], left)[0]:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                pytest.fail(f"reader hung for more than {t_end:g} s (child killed)")
+            data = fh.read1(65536)
+            if not data:
+                break
+            chunks.append(data)
+    _, status = os.waitpid(pid, 0)
+    detail = b"".join(chunks).decode(errors="replace")
+    if os.WIFSIGNALED(status):
+        pytest.fail(f"reader crashed the process: signal {os.WTERMSIG(status)} "
+                    f"({signal.Signals(os.WTERMSIG(status)).name})")
+    assert os.WEXITSTATUS(status) == 0, f"reader raised a non-GeorefError (or a bad result):\n{detail}"
+
+
 # ---------------------------------------------------------------------------------------------------------
 # byte / text mutations
 # ---------------------------------------------------------------------------------------------------------
@@ -255,9 +301,25 @@ def _json_regions(doc: dict) -> dict[str, list[tuple]]:
 # ---------------------------------------------------------------------------------------------------------
 # seed files
 # ---------------------------------------------------------------------------------------------------------
+class Seeds(dict):
+    """A dict of seeds whose repr stays short in hypothesis' failure reports."""
+
+    def __repr__(self) -> str:
+        return f"<seeds {', '.join(f'{k}: {len(v) if isinstance(v, bytes) else type(v).__name__}' for k, v in self.items())}>"
+
+
+class _ShortPath(type(Path())):
+    def __repr__(self) -> str:
+        return "<fuzz tmp dir>"
+
+
+class Seed(bytes):
+    def __repr__(self) -> str:
+        return f"<seed file, {len(self)} bytes>"
+
 @pytest.fixture(scope="session")
 def fuzz_dir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("fuzz")
+    return _ShortPath(tmp_path_factory.mktemp("fuzz"))
 
 
 @pytest.fixture(scope="session")
@@ -265,12 +327,12 @@ def nrw_crop(data_dir) -> bytes:
     """The first 3 buildings of the NRW LoD2 tile (CityGML 1.0, xlink solids), a well-formed document."""
     text = (data_dir / "citygml" / "LoD2_32_327_5727_1_NW.gml").read_bytes()
     starts = [m.start() for m in re.finditer(rb"  <core:cityObjectMember>", text)]
-    return text[:starts[3]] + b"</core:CityModel>\n"
+    return Seed(text[:starts[3]] + b"</core:CityModel>\n")
 
 
 @pytest.fixture(scope="session")
 def lod3_seed(data_dir) -> bytes:
-    return (data_dir / "citygml" / "ingolstadt_lod3_4018155_v2.xml").read_bytes()
+    return Seed((data_dir / "citygml" / "ingolstadt_lod3_4018155_v2.xml").read_bytes())
 
 
 def _reindex(b: Any, m: dict[int, int]) -> Any:
@@ -310,13 +372,13 @@ def cityjson_seeds(data_dir) -> dict[str, tuple[dict, str | None]]:
         for g in o.get("geometry", []):
             g["boundaries"] = _reindex(g["boundaries"], m)
         crop["CityObjects"][oid] = o
-    return {
+    return Seeds({
         "zurich": (crop, None),
         "3dbag": (json.loads((data_dir / "cityjson" / "3dbag_denbosch_multi_lod.city.json").read_text()),
                   "EPSG:7415"),
         "denhaag": (json.loads((data_dir / "cityjson" / "denhaag_DH_01_subs.city.json").read_text()),
                     "EPSG:28992+5709"),
-    }
+    })
 
 
 @pytest.fixture(scope="session")
@@ -338,12 +400,12 @@ def tif_crop(data_dir, fuzz_dir) -> bytes:
     with rasterio.open(out, "w", **prof) as dst:
         dst.write(z, 1)
         dst.update_tags(**tags)
-    return out.read_bytes()
+    return Seed(out.read_bytes())
 
 
 @pytest.fixture(scope="session")
 def trixi_seed(data_dir) -> bytes:
-    return (data_dir / "dtm" / "nrw_dgm1_32_357_5646_decimated20m_trixi.txt").read_bytes()
+    return Seed((data_dir / "dtm" / "nrw_dgm1_32_357_5646_decimated20m_trixi.txt").read_bytes())
 
 
 @pytest.fixture(scope="session")
@@ -355,7 +417,7 @@ def xyz_seed(data_dir) -> bytes:
     nums = np.array(vals[2:], dtype=float)
     xs, ys, z = nums[:nx], nums[nx:nx + ny], nums[nx + ny:].reshape(ny, nx)
     lines = ["x y z"] + [f"{xs[i]:.2f} {ys[j]:.2f} {z[j, i]:.2f}" for j in range(12) for i in range(12)]
-    return ("\n".join(lines) + "\n").encode()
+    return Seed(("\n".join(lines) + "\n").encode())
 
 
 @pytest.fixture(scope="session")
@@ -368,7 +430,7 @@ def laz_crop(data_dir, fuzz_dir) -> bytes:
     sub.points = las.points[:1500].copy()
     out = fuzz_dir / "seed_crop.laz"
     sub.write(str(out))
-    return out.read_bytes()
+    return Seed(out.read_bytes())
 
 
 @pytest.fixture(scope="session")
@@ -381,12 +443,12 @@ def trajectory_seeds(fuzz_dir) -> dict[str, bytes]:
     t = np.column_stack([364560 + 0.2 * np.arange(k), 5621380 + rng.normal(0, 0.01, k), np.full(k, 55.0)])
     theta = np.column_stack([rng.normal(0, 0.01, k), rng.normal(0, 0.01, k), np.linspace(1.4, 1.5, k)])
     sig = np.tile([0.02, 0.02, 0.03, 1e-3, 1e-3, 2e-3], (k, 1))
-    out = {}
+    out = Seeds()
     for name, fn in (("csv", lambda p: write_trajectory_csv(p, times, t, theta, sig, {"n_points": np.arange(k)})),
                      ("tum", lambda p: write_tum(p, times, t, theta))):
         p = fuzz_dir / f"seed.{name}"
         fn(p)
-        out[name] = p.read_bytes()
+        out[name] = Seed(p.read_bytes())
     return out
 
 
@@ -507,8 +569,8 @@ def test_fuzz_geotiff(tif_crop, fuzz_dir, data):
     from georef_fg.io.dtm import describe_dtm, read_dtm
 
     p = _write(fuzz_dir / "crop.tif", data.draw(mutate_bytes(tif_crop, text=False)))
-    _check_dtm(read_or_reject(read_dtm, p))
-    read_or_reject(describe_dtm, p)
+    read_or_reject_isolated(read_dtm, p, check=_check_dtm)
+    read_or_reject_isolated(describe_dtm, p)
 
 
 @pytest.mark.parametrize("keep", [0, 8, 300, 4096, 200_000, 2_000_000])
@@ -558,9 +620,9 @@ def test_fuzz_laz(laz_crop, fuzz_dir, data):
     from georef_fg.io.scans import describe_scan, iter_scan_chunks, read_scan
 
     p = _write(fuzz_dir / "crop.laz", data.draw(mutate_bytes(laz_crop, text=False)))
-    _check_scan(read_or_reject(read_scan, p, require_gps_time=data.draw(st.booleans())))
-    read_or_reject(lambda q: sum(len(c) for c in iter_scan_chunks(q, 500)), p)
-    read_or_reject(describe_scan, p)
+    read_or_reject_isolated(read_scan, p, require_gps_time=data.draw(st.booleans()), check=_check_scan)
+    read_or_reject_isolated(lambda q: sum(len(c) for c in iter_scan_chunks(q, 500)), p)
+    read_or_reject_isolated(describe_scan, p)
 
 
 @pytest.mark.parametrize("keep", [0, 100, 227, 1000, 300_000])

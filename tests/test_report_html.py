@@ -28,6 +28,8 @@ from georef_fg.report.clouds import write_estimator_clouds
 from georef_fg.report.data import cumulative_rmse, load_results
 from georef_fg.report.html import SUMMARY_COLUMNS, build_report, format_value, get_path
 
+pytestmark = pytest.mark.slow   # builds whole reports (a few seconds under load)
+
 LEVER = np.array([0.4, -0.3, 1.6])
 RATE_HZ = 20.0
 K = 240
@@ -233,3 +235,22 @@ def test_report_without_dataset_still_builds(tmp_path):
     assert {"fig-plan_view", "fig-cumulative_rmse", "fig-nees", "fig-error_bands"} <= keys
     assert "fig-clouds" not in keys
     assert "no dataset_path" in path.read_text()
+
+
+def test_report_without_reference(tmp_path):
+    """No laser tracker (e.g. the inner courtyard): plan view and pose figures only, and a note saying why."""
+    dataset, _ = make_results(tmp_path, with_clouds=False)
+    (tmp_path / "reference.csv").unlink()
+    s = rio.read_summary(tmp_path)
+    s["config"]["reference_lever_arm_b"] = None
+    for e in s["estimators"].values():
+        for k in ("rmse_m", "nees", "nees_share_95"):
+            e.pop(k, None)
+    rio.write_summary(tmp_path, s)
+    path = build_report(tmp_path, dataset=dataset, clouds=False)
+    doc = lhtml.fromstring(path.read_text())
+    assert {f.get("id") for f in doc.iter("figure")} == {"fig-plan_view", "fig-pose_change",
+                                                                 "fig-pose_change_pose"}
+    assert "no laser-tracker reference" in path.read_text()
+    cells = [td.text_content() for td in doc.get_element_by_id("summary-table").iter("td")]
+    assert "–" in cells

@@ -12,6 +12,7 @@ from georef_fg.sim.scenarios import simulate
 SCEN = Path(__file__).resolve().parents[1] / "scenarios" / "xanten_street.toml"
 
 
+@pytest.mark.data
 def test_xanten_street_short(data_dir, tmp_path, monkeypatch):
     monkeypatch.setenv("GEOREF_FG_DATA", str(data_dir))
     monkeypatch.setenv("PROJ_NETWORK", "OFF")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -92,11 +93,14 @@ def main() -> None:
     asg = PlaneAssigner(model, dtm, AssignmentConfig(), noise)
 
     def timed(f):
+        """(median wall ms, p90 wall ms, median CPU ms of this process: less sensitive to a shared machine)."""
         f()
-        ts = []
+        ts, cs = [], []
         for _ in range(args.repeat):
-            t0 = time.perf_counter(); f(); ts.append(time.perf_counter() - t0)
-        return 1e3 * float(np.median(ts)), 1e3 * float(np.percentile(ts, 90))
+            t0, c0 = time.perf_counter(), time.process_time()
+            f()
+            ts.append(time.perf_counter() - t0); cs.append(time.process_time() - c0)
+        return 1e3 * float(np.median(ts)), 1e3 * float(np.percentile(ts, 90)), 1e3 * float(np.median(cs))
 
     idx = voxel_subsample(raw, 0.25)
     if 0 < args.points < len(idx):
@@ -117,10 +121,11 @@ def main() -> None:
     print(f"raw points {res['raw_points']}, voxels {res['voxels']}, used {res['points']}, assigned {a.n_points} "
           f"to {a.n_planes} planes ({res['assigned_model_planes']} facades)")
     for k in ("subsample_ms", "closest_facade_ms", "assign_ms"):
-        print(f"{k:20s} median {res[k][0]:7.2f} ms   p90 {res[k][1]:7.2f} ms")
+        print(f"{k:20s} median {res[k][0]:7.2f} ms   p90 {res[k][1]:7.2f} ms   CPU median {res[k][2]:7.2f} ms")
     print("assign without the closest-facade query: "
           f"~{res['assign_ms'][0] - res['closest_facade_ms'][0]:.2f} ms")
     print("stats:", res["stats"])
+    print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(res, fh, indent=2)

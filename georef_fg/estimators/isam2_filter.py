@@ -25,6 +25,7 @@ import numpy as np
 from georef_fg.errors import EstimationError
 from georef_fg.estimators.base import Epoch, EstimationContext, EstimationResult, ProgressCallback
 from georef_fg.estimators.graph.builder import (EpochRecord, GraphBuilder, describe_gtsam_error, isam2_params,
+                                                needs_relinearization,
                                                 make_result, pose_and_cov, pose_of, record_of, state_change)
 from georef_fg.estimators.graph.keys import V, X, key_name
 
@@ -56,6 +57,8 @@ class ISAM2Filter:
         ts, ths, covs, iters, n_rej, upd_s = [], [], [], [], [], []
         error: EstimationError | None = None
         pose_prev = vel_prev = None
+        thr = float(gcfg.relinearize_threshold)
+        frozen = gtsam.KeyList()
         stage, ep = "start", None
         for k, ep in enumerate(epochs):
             try:
@@ -79,22 +82,25 @@ class ISAM2Filter:
                 vals.insert(new_planes)
                 stage = "update"
                 tu = time.perf_counter()
-                isam.update(g, vals)
+                isam.update(g, vals, [], None, frozen)
                 est = isam.calculateEstimatePose3(X(k))
                 n_upd = 1
-                for _ in range(gcfg.max_extra_updates):
-                    isam.update()
+                lin = pose_p
+                # IEKF-like iterations: relinearise the newest pose while its correction is not converged;
+                # an update without relinearisation would change nothing, so it is skipped
+                while (n_upd <= gcfg.max_extra_updates and state_change(lin, est) >= gcfg.tolerance
+                       and needs_relinearization(lin, est, thr)):
+                    isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, frozen)
                     n_upd += 1
-                    new = isam.calculateEstimatePose3(X(k))
-                    change = state_change(est, new)
-                    est = new
-                    if change < gcfg.tolerance:
-                        break
+                    lin = est                      # X(k) was relinearised at the previous estimate
+                    est = isam.calculateEstimatePose3(X(k))
                 upd_s.append(time.perf_counter() - tu)
                 stage = "marginal"
                 t, th, C = pose_and_cov(est, _cov(isam, X(k)))
                 vel_prev = isam.calculateEstimateVector(V(k))
                 pose_prev = est
+                frozen.push_back(X(k))             # from now on held at its filtered linearisation point
+                frozen.push_back(V(k))
             except (RuntimeError, IndexError) as exc:  # gtsam exceptions (IndeterminantLinearSystemException, ...)
                 var = describe_gtsam_error(exc) or key_name(X(k - 1) if stage == "prediction" else X(k))
                 error = EstimationError(f"iSAM2 {stage} failed at epoch {ep.index} (variable {var}): {exc}",

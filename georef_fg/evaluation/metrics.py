@@ -123,7 +123,8 @@ def evaluate_estimate(times_s: FloatArray, positions: FloatArray, euler_rad: Flo
             err = (ccr - ref_xyz)[valid]
         out["reference_epochs"] = int(valid.sum())
         out["rmse_m"] = rmse_per_axis(err)
-        ac = along_cross_track(err, travel_directions(reference.times_s, reference.xyz, t[valid]))
+        ref_track = reference.xyz if to_project is None else np.asarray(to_project(reference.xyz), float)
+        ac = along_cross_track(err, travel_directions(reference.times_s, ref_track, t[valid]))
         out["along_cross_rmse_m"] = {"along": _rms(ac[:, 0]), "cross": _rms(ac[:, 1])}
         out["max_abs_error_m"] = ({a: float(np.max(np.abs(err[:, i]))) for i, a in enumerate(AXES[:3])}
                                   if err.size else None)

@@ -127,9 +127,12 @@ def evaluate_results_dir(results_dir: str | Path, reference: str | Path | None =
     return summary
 
 
-def _cm(entry: dict[str, Any], axis: str) -> str:
-    v = (entry.get("rmse_m") or {}).get(axis)
-    return f"{100.0 * v:8.2f}" if isinstance(v, (int, float)) else f"{'-':>8}"
+def _cm(rmse: dict[str, Any] | None, axis: str) -> str:
+    v = (rmse or {}).get(axis)
+    if not isinstance(v, (int, float)):
+        return f"{'-':>8}"
+    cm = 100.0 * v
+    return f" {cm:7.2f}" if abs(cm) < 9999.995 else f" {cm:7.1e}"  # a diverged run keeps the columns
 
 
 def _num(v: Any, fmt: str, width: int) -> str:
@@ -138,18 +141,25 @@ def _num(v: Any, fmt: str, width: int) -> str:
 
 def format_summary_table(summary: dict[str, Any]) -> str:
     """Fixed-width table: estimator, RMSE E/N/U/3D (cm), runtime (s), real-time factor, mean points/planes,
-    NEES share in the 95 % interval. Failed estimators are listed with their error."""
+    NEES share in the 95 % interval. Without a reference the RMSE against the simulated truth is shown
+    (marked *). Failed estimators are listed with their error."""
     head = (f"{'estimator':<15}{'E cm':>8}{'N cm':>8}{'U cm':>8}{'3D cm':>8}{'runtime s':>11}{'RT x':>8}"
             f"{'points':>8}{'planes':>8}{'NEES95':>8}")
     lines = [head, "-" * len(head)]
+    vs_truth = False
     for name, e in (summary.get("estimators") or {}).items():
         if e.get("error"):
             lines.append(f"{name:<15}failed: {e['error']}")
             continue
-        lines.append(f"{name:<15}{_cm(e, 'east')}{_cm(e, 'north')}{_cm(e, 'up')}{_cm(e, '3d')}"
+        rmse, label = e.get("rmse_m"), name
+        if not rmse and e.get("truth_rmse_m"):
+            rmse, label, vs_truth = e["truth_rmse_m"], name + "*", True
+        lines.append(f"{label:<15}{_cm(rmse, 'east')}{_cm(rmse, 'north')}{_cm(rmse, 'up')}{_cm(rmse, '3d')}"
                      f"{_num(e.get('runtime_s'), '.2f', 11)}{_num(e.get('realtime_factor'), '.1f', 8)}"
                      f"{_num(e.get('mean_assigned_points'), '.0f', 8)}{_num(e.get('mean_assigned_planes'), '.1f', 8)}"
                      f"{_num(e.get('nees_share_95'), '.2f', 8)}")
+    if vs_truth:
+        lines.append("* no reference: RMSE of the body origin against the simulated truth")
     pre = summary.get("preprocess_s")
     if isinstance(pre, (int, float)):
         lines.append(f"preprocessing (read, calibrate, subsample; shared): {pre:.2f} s")

@@ -543,3 +543,52 @@ def plot_dataset(ds: Dataset, out_dir: Path, epoch: RawEpoch | None) -> list[Pat
         plt.close(fig)
         paths.append(p)
     return paths
+
+
+# ------------------------------------------------------------------------------------------------ writing
+
+class LazStreamWriter:
+    """Streaming LAZ writer (LAS 1.4, point format 6: GPS time, point_source_id = scanner id), scanner frame."""
+
+    def __init__(self, path: Path, scale: float) -> None:
+        import datetime
+
+        import laspy
+
+        header = laspy.LasHeader(point_format=6, version="1.4")
+        header.scales = np.array([scale] * 3)
+        header.offsets = np.zeros(3)
+        header.creation_date = datetime.date(2020, 1, 1)   # fixed: byte-identical files for one seed
+        header.generating_software = "georef_fg simulator"
+        header.system_identifier = "georef_fg"
+        self._laspy = laspy
+        self._header = header
+        self._writer = laspy.open(str(path), mode="w", header=header, do_compress=True)
+        self.count = 0
+
+    def write(self, points: FloatArray, gps_time: FloatArray, scanner_id: int) -> None:
+        if len(points) == 0:
+            return
+        rec = self._laspy.ScaleAwarePointRecord.zeros(len(points), header=self._header)
+        rec.x, rec.y, rec.z = points[:, 0], points[:, 1], points[:, 2]
+        rec.gps_time = gps_time
+        rec.point_source_id = np.full(len(points), scanner_id, dtype=np.uint16)
+        self._writer.write_points(rec)
+        self.count += len(points)
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+def write_mesh_ply(path: Path, vertices: FloatArray, triangles: np.ndarray) -> Path:
+    """A triangle mesh (world frame) as binary PLY, unused vertices dropped (for plots of the true world)."""
+    from georef_fg._o3d import o3d
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    used, inv = np.unique(np.asarray(triangles).ravel(), return_inverse=True)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, float)[used]),
+                                     o3d.utility.Vector3iVector(inv.reshape(-1, 3).astype(np.int32)))
+    if not o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False, compressed=False):
+        raise DataError("cannot write the mesh", path)
+    return path

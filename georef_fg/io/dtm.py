@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import gzip
 import logging
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -183,7 +184,7 @@ def _read_grid(path: Path) -> _Grid:
     try:
         with _open_text(path) as fh:
             text = fh.read()
-    except (OSError, EOFError, gzip.BadGzipFile) as exc:
+    except (OSError, EOFError, gzip.BadGzipFile, zlib.error) as exc:  # zlib.error: corrupt .gz stream
         raise ModelFileError(f"cannot read DTM text file: {exc}", path) from exc
     head = text.lstrip()[:200].lower()
     if head.startswith("# number of x values"):

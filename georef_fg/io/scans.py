@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from struct import error as struct_error
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -197,13 +198,51 @@ def _las_to_scan(pts, header, path: Path, require_gps_time: bool, crs_info) -> S
     return ScanData(P, t, sid, out_crs, hfac, unit, str(path))
 
 
+def _check_laz_chunk_table(path: Path, header) -> None:
+    """Validate the LAZ chunk table before lazrs reads it: lazrs allocates `number_of_chunks` entries
+    unchecked, and a corrupt count aborts the whole process ("memory allocation of N bytes failed")."""
+    import struct
+
+    if not any(getattr(v, "user_id", "") == "laszip encoded" for v in header.vlrs):
+        return
+    size = path.stat().st_size
+    start = int(header.offset_to_point_data)
+    with open(path, "rb") as fh:
+        fh.seek(start)
+        raw = fh.read(8)
+        if len(raw) < 8:
+            raise DataError("truncated LAZ file (no chunk table offset after the header)", path)
+        off = struct.unpack("<q", raw)[0]
+        if off == -1:  # offset not written in place: LASzip stores it in the last 8 bytes
+            fh.seek(max(size - 8, 0))
+            off = struct.unpack("<q", fh.read(8).rjust(8, b"\0"))[0]
+        if not start + 8 <= off <= size - 8:
+            raise DataError(f"broken LAZ file: chunk table offset {off} outside the point data "
+                            f"({start + 8}..{size - 8})", path)
+        fh.seek(off)
+        _, n_chunks = struct.unpack("<II", fh.read(8))
+    limit = min(int(header.point_count) + 1, size - start)
+    if n_chunks > limit:
+        raise DataError(f"broken LAZ file: chunk table with {n_chunks} chunks for {header.point_count} points "
+                        f"in {size - start} bytes", path)
+
+
 def _open_las(path: Path):
     import laspy
 
     try:
-        return laspy.open(str(path))
+        reader = laspy.open(str(path))
     except Exception as exc:  # laspy/lazrs raise many types (LaspyException, LazrsError, OSError, ...)
         raise DataError(f"cannot read LAS/LAZ file: {exc}", path) from exc
+    try:
+        _check_laz_chunk_table(path, reader.header)
+    except DataError:
+        reader.close()
+        raise
+    except (OSError, struct_error) as exc:
+        reader.close()
+        raise DataError(f"cannot read the LAZ chunk table: {exc}", path) from exc
+    return reader
 
 
 def read_scan(path: str | Path, require_gps_time: bool = False) -> ScanData:

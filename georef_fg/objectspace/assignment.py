@@ -101,9 +101,9 @@ def _sigma_from_rotated(q: FloatArray, n: FloatArray, C: FloatArray | None, E: F
     if C is None:
         return np.sqrt(var), np.zeros(q.shape[0])
     a = _jacobian_from_rotated(q, n, E)
-    var += ((a @ C) * a).sum(axis=1)
-    ar = a[:, 3:]
-    var_rot = ((ar @ C[3:, 3:]) * ar).sum(axis=1)
+    var += np.einsum("ij,ij->i", a @ C, a)           # einsum: axis-1 sums over 6 columns are slow
+    ar = np.ascontiguousarray(a[:, 3:])
+    var_rot = np.einsum("ij,ij->i", ar @ C[3:, 3:], ar)
     return np.sqrt(np.maximum(var, 0.0)), np.sqrt(np.maximum(var_rot, 0.0))
 
 

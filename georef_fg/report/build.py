@@ -182,8 +182,16 @@ def make_figures(data: ResultsData, clouds: CloudSet | None = None) -> list[Figu
     figs.append(FigureInfo("pose_change", p, f"{primary}: change of the pose since the first epoch and its "
                            "estimated standard deviations; grey: number of assigned planes (cf. thesis Fig. 5.14)."))
 
+    # Fig. 5.15 (a): the pose information's change over time
+    if "pose" in data.trajectories:
+        trp = data.trajectories["pose"]
+        p = F.plot_pose_change(out / "pose_change_pose.png", trp.times_s, trp.positions_world(),
+                               trp.euler_deg, trp.sigma_xyz_m, trp.sigma_euler_deg, None, "pose information")
+        figs.append(FigureInfo("pose_change_pose", p, "Pose information: change since the first epoch and "
+                               "its standard deviations (cf. thesis Fig. 5.15 a)."))
+
     if data.errors:
-        # Fig. 5.15: pose information (and LKF) against the laser tracker
+        # Fig. 5.15 (b, c): pose information (and LKF) against the laser tracker
         dev = {n: (data.trajectories[n].times_s, data.errors[n]) for n in ("pose", "lkf") if n in data.errors}
         if dev:
             p = F.plot_reference_deviation(out / "pose_information_deviation.png", dev, t0=t0,
@@ -191,12 +199,6 @@ def make_figures(data: ResultsData, clouds: CloudSet | None = None) -> list[Figu
             figs.append(FigureInfo("pose_information_deviation", p, "Deviation of the pose information (pose) "
                                    "and of the LKF on it from the laser-tracker reflector position, per axis "
                                    "(cf. thesis Fig. 5.15 b, c)."))
-        if "pose" in data.trajectories:
-            trp = data.trajectories["pose"]
-            p = F.plot_pose_change(out / "pose_change_pose.png", trp.times_s, trp.positions_world(),
-                                   trp.euler_deg, trp.sigma_xyz_m, trp.sigma_euler_deg, None, "pose information")
-            figs.append(FigureInfo("pose_change_pose", p, "Pose information: change since the first epoch and "
-                                   "its standard deviations (cf. thesis Fig. 5.15 a)."))
 
         # Fig. 5.17 / 5.18: cumulative RMSE
         series = {n: (data.trajectories[n].times_s, cumulative_rmse(data.errors[n])) for n in names}

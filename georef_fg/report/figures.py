@@ -100,7 +100,7 @@ def running_mean(t: FloatArray, v: FloatArray, window_s: float) -> FloatArray:
     t = np.asarray(t, float)
     v = np.asarray(v, float)
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
-    n = max(1, int(round(window_s / dt)))
+    n = min(max(1, int(round(window_s / dt))), max(1, v.size))
     ok = np.isfinite(v)
     k = np.ones(n)
     num = np.convolve(np.where(ok, v, 0.0), k, mode="same")

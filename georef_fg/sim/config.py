@@ -129,7 +129,7 @@ class PlatformConfig(_Frozen):
     lateral_wiggle_m: float = Field(0.10, ge=0)
     bump_time_s: tuple[float, float] = (8.3, 8.7)        # car: bump (vertical jolt + pitch)
     bump_height_m: float = 0.03
-    bump_pitch_deg: float = 0.8
+    bump_pitch_deg: float = 0.3
     altitude_m: tuple[float, float] = (5.0, 9.0)         # drone: min/max height above the yard
     yard_inset_m: float = Field(5.0, gt=0)               # drone: distance of the loop from the walls
     heading_amplitude_deg: float = Field(40.0, ge=0)     # drone: heading deviation from the track

@@ -15,8 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from georef_fg.conventions import FloatArray
-from georef_fg.errors import ConfigError, DataError
+from georef_fg.errors import ConfigError
 from georef_fg.sim import platforms, poses, world as worlds
 from georef_fg.sim.config import (CityGMLWorld, InnerCourtyardWorld, ScenarioConfig, UrbanCanyonWorld,
                                   load_scenario, resolve_model_path)
@@ -117,46 +116,13 @@ def building_model(world: worlds.World, frame: Any, source: str):
                        n_building_parts=len(parts), meta={"parts": parts}, orient=False)
 
 
-class _LazStream:
-    """Streaming LAZ writer (LAS 1.4, point format 6: GPS time, point_source_id = scanner id), scanner frame."""
-
-    def __init__(self, path: Path, scale: float) -> None:
-        import datetime
-
-        import laspy
-
-        header = laspy.LasHeader(point_format=6, version="1.4")
-        header.scales = np.array([scale] * 3)
-        header.offsets = np.zeros(3)
-        header.creation_date = datetime.date(2020, 1, 1)   # fixed: byte-identical files for one seed
-        header.generating_software = "georef_fg simulator"
-        header.system_identifier = "georef_fg"
-        self._laspy = laspy
-        self._header = header
-        self._writer = laspy.open(str(path), mode="w", header=header, do_compress=True)
-        self.count = 0
-
-    def write(self, points: FloatArray, gps_time: FloatArray, scanner_id: int) -> None:
-        if len(points) == 0:
-            return
-        rec = self._laspy.ScaleAwarePointRecord.zeros(len(points), header=self._header)
-        rec.x, rec.y, rec.z = points[:, 0], points[:, 1], points[:, 2]
-        rec.gps_time = gps_time
-        rec.point_source_id = np.full(len(points), scanner_id, dtype=np.uint16)
-        self._writer.write_points(rec)
-        self.count += len(points)
-
-    def close(self) -> None:
-        self._writer.close()
-
-
 def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = None, epochs: int | None = None,
              progress: bool = True) -> Path:
     """Simulate a scenario into `out_dir` (created; existing dataset files are overwritten). Returns out_dir."""
     from georef_fg.crs import make_local_frame
     from georef_fg.io.citygml import write_citygml
-    from georef_fg.io.dataset import (DATASET_FILE, FORMAT, FORMAT_VERSION, convergence_rad, write_pose_csv,
-                                      write_reference_csv)
+    from georef_fg.io.dataset import (DATASET_FILE, FORMAT, FORMAT_VERSION, LazStreamWriter, convergence_rad,
+                                      write_mesh_ply, write_pose_csv, write_reference_csv)
     from georef_fg.io.dtm import write_geotiff
     from georef_fg.objectspace.dtm import DTM
 
@@ -192,7 +158,9 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     write_citygml(model, out / "model.gml")
     dtm = DTM(world.dtm_x0, world.dtm_y0, world.dtm_resolution_m, world.dtm_heights, frame, "simulated")
     write_geotiff(dtm, out / "dtm.tif")
-    true_file = _write_true_world(world, out / "truth" / "true_world.ply")
+    keep = world.true_labels != worlds.LABEL_TERRAIN
+    write_mesh_ply(out / "truth" / "true_world.ply", world.true_vertices, world.true_triangles[keep])
+    true_file = "truth/true_world.ply"
 
     # --- trajectories
     (out / "truth").mkdir(exist_ok=True)
@@ -234,7 +202,7 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     # --- scans, epoch by epoch
     (out / "scans").mkdir(exist_ok=True)
     caster = RayCaster(world.true_vertices, world.true_triangles)
-    writers = [_LazStream(out / "scans" / f"{sc.cfg.name}.laz", sim.laz_scale_m) for sc in scanners]
+    writers = [LazStreamWriter(out / "scans" / f"{sc.cfg.name}.laz", sim.laz_scale_m) for sc in scanners]
     dt = 1.0 / sim.platform.rate_hz
     counts = np.zeros(K, dtype=np.int64)
     bar = None
@@ -266,18 +234,3 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     (out / DATASET_FILE).write_text(toml_dumps(doc) + "\n")
     log.info("simulated %s: %d epochs, %d points, into %s", cfg.name, K, int(counts.sum()), out)
     return out
-
-
-def _write_true_world(world: worlds.World, path: Path) -> str:
-    """The true world without the terrain (walls with details, roofs, clutter) as PLY, for plots."""
-    from georef_fg._o3d import o3d
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    keep = world.true_labels != worlds.LABEL_TERRAIN
-    T = world.true_triangles[keep]
-    used, inv = np.unique(T.ravel(), return_inverse=True)
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(world.true_vertices[used]),
-                                     o3d.utility.Vector3iVector(inv.reshape(-1, 3).astype(np.int32)))
-    if not o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False, compressed=False):
-        raise DataError("cannot write the true-world mesh", path)
-    return "truth/true_world.ply"

@@ -216,10 +216,34 @@ def describe_gtsam_error(exc: BaseException) -> str | None:
         return m.group(1)
 
 
+#: relinearisation threshold of the Pose3 translation part, as a multiple of the rotation threshold (m per rad).
+#: The Jacobians of the point, pose-prior and motion factors w.r.t. the Pose3 tangent depend on R only
+#: (d(R p + t) = R(-[p]x omega + v)); translation deltas matter only through the coupling of omega and v in
+#: Pose3's Exp (error <= |omega| |v| / 2 = 2.5 thr^2 m). V enters the motion factor linearly: never relinearised.
+TRANSLATION_RELINEARIZE_FACTOR = 5.0
+_NEVER = 1e12
+
+
+def relinearize_thresholds(threshold: float) -> gtsam.ISAM2ThresholdMap:
+    """Per-type thresholds: X [rotation `threshold` rad, translation 5 x threshold m], V never,
+    P (plane normal rad, distance m) `threshold`."""
+    m = gtsam.ISAM2ThresholdMap()
+    m.insert(("x", np.array([threshold] * 3 + [TRANSLATION_RELINEARIZE_FACTOR * threshold] * 3)))
+    m.insert(("v", np.full(6, _NEVER)))
+    m.insert(("p", np.full(3, threshold)))
+    return m
+
+
+def needs_relinearization(linpoint: gtsam.Pose3, estimate: gtsam.Pose3, threshold: float) -> bool:
+    """Would iSAM2 relinearise this pose (its delta above the per-type thresholds)?"""
+    d = np.abs(linpoint.localCoordinates(estimate))
+    return bool(np.max(d[0:3]) > threshold or np.max(d[3:6]) > TRANSLATION_RELINEARIZE_FACTOR * threshold)
+
+
 def isam2_params(graph_cfg) -> gtsam.ISAM2Params:
-    """ISAM2Params from GraphConfig (relinearize threshold/skip, factorisation)."""
+    """ISAM2Params from GraphConfig (relinearize threshold per type, skip, factorisation)."""
     p = gtsam.ISAM2Params()
-    p.setRelinearizeThreshold(float(graph_cfg.relinearize_threshold))
+    p.setRelinearizeThreshold(relinearize_thresholds(float(graph_cfg.relinearize_threshold)))
     p.relinearizeSkip = int(graph_cfg.relinearize_skip)
     p.setFactorization(graph_cfg.factorization)
     return p

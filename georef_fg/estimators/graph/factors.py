@@ -131,17 +131,23 @@ def plane_from_value(p: gtsam.OrientedPlane3) -> Plane:
 # error functions (module level, data bound by functools.partial)
 
 def _pose_rows(a: FloatArray, pb: FloatArray) -> FloatArray:
-    """d(n . (R p + t))/d[omega, v] rows for a = R^T n (N,3), p (N,3) -> (N,6)."""
-    return np.hstack([np.cross(pb, a), a])
+    """d(n . (R p + t))/d[omega, v] rows for a = R^T n (N,3), p (N,3) -> (N,6) = [p x a, a]."""
+    J = np.empty((pb.shape[0], 6))
+    px, py, pz = pb[:, 0], pb[:, 1], pb[:, 2]
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    J[:, 0] = py * az - pz * ay
+    J[:, 1] = pz * ax - px * az
+    J[:, 2] = px * ay - py * ax
+    J[:, 3:6] = a
+    return J
 
 
 def _point_plane_error(pb: FloatArray, n: FloatArray, d: FloatArray, key: int, robust: tuple[str, float, FloatArray] | None,
                        this: gtsam.CustomFactor, values: gtsam.Values, H) -> FloatArray:
     T = values.atPose3(key)
     R = T.rotation().matrix()
-    t = T.translation()
     a = n @ R                                   # rows R^T n_i
-    e = np.einsum("ij,ij->i", pb, a) + n @ t - d
+    e = (pb * a).sum(axis=1) + (n @ T.translation() - d)
     J = _pose_rows(a, pb) if H is not None else None
     if robust is not None:                      # per-residual IRLS: weights from the current residuals
         kernel, k, sigma = robust
