@@ -384,7 +384,8 @@ def estimator_stats(result: EstimationResult, wall_s: float, duration_s: float, 
 
 
 # ---------------------------------------------------------------------------------------- provenance
-def _git_revision() -> str | None:
+def git_revision() -> str | None:
+    """HEAD of the repository holding the package (+ "-dirty" with uncommitted changes), or None."""
     root = Path(__file__).resolve().parents[1]
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5)
@@ -547,7 +548,7 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
         },
         "version": georef_fg.__version__,
         "versions": versions(),
-        "git_revision": _git_revision(),
+        "git_revision": git_revision(),
         "preprocess_s": pre.preprocess_s,
         "preprocess": {"epochs": pre.epochs, "duration_s": duration, "dt_s": dt,
                        "median_points_captured": pre.median_points_captured,

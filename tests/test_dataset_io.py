@@ -73,7 +73,7 @@ def test_points_lie_on_the_true_world(canyon):
     scene.add_triangles(o3d.core.Tensor(w.true_vertices.astype(np.float32)),
                         o3d.core.Tensor(w.true_triangles.astype(np.uint32)))
     total = 0
-    for ep in ds.iter_epochs():
+    for ep in ds.iter_epochs(with_gps_time=True):
         assert np.all((ep.gps_time >= ds.epoch_times_s[ep.index]) & (ep.gps_time < ds.epoch_times_s[ep.index] + 0.01))
         pb = np.empty_like(ep.points_s)
         for sc in ds.scanners:

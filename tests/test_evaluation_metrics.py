@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from georef_fg.conventions import euler_to_matrix
 from georef_fg.evaluation.metrics import (along_cross_track, chi2_interval, cumulative_rmse, evaluate_estimate,
                                           nees, nees_summary, orientation_errors, rmse_per_axis)
 from georef_fg.evaluation.reference import (Reference, Truth, interpolate_positions, interpolate_truth,
@@ -197,6 +196,6 @@ def test_summary_table_columns_and_fallbacks():
     assert lines[0].split() == ["estimator", "E", "cm", "N", "cm", "U", "cm", "3D", "cm", "runtime", "s",
                                 "RT", "x", "points", "planes", "NEES95"]
     assert lines[2].split() == ["iekf", "1.23", "2.00", "3.00", "4.00", "2.00", "12.4", "350", "41.0", "0.90"]
-    assert lines[3].split()[:3] == ["big*", "3.9e+04", "100.00"] and len(lines[3]) == len(lines[0]) - 16
+    assert lines[3].split()[:3] == ["big*", "3.9e+04", "100.00"] and len(lines[3]) == len(lines[0])
     assert lines[4] == "smoother       failed: not available"
     assert lines[-1].endswith("1.50 s") and lines[-2].startswith("* no reference")

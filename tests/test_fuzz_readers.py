@@ -33,7 +33,7 @@ from georef_fg.errors import GeorefError
 os.environ.setdefault("PROJ_NETWORK", "OFF")
 
 SCALE = float(os.environ.get("GEOREF_FG_FUZZ_SCALE", "1"))
-DEADLINE_S = 20.0  # hard per-example limit (shared 2-core CI machine); a read of a seed takes < 1 s
+DEADLINE_S = 15.0  # hard per-example limit (shared 2-core CI machine); a read of a seed takes < 1 s
 
 
 def fuzz_settings(n: int) -> settings:
@@ -85,50 +85,101 @@ def read_or_reject(fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
         return None
 
 
-def read_or_reject_isolated(fn: Callable[..., Any], *args: Any, check: Callable[[Any], None] | None = None,
-                            **kw: Any) -> None:
-    """read_or_reject (+ check of the result) in a forked child, for readers in native code (lazrs, GDAL):
-    an abort or segfault there fails this example instead of killing the test session."""
-    import select
-    import traceback
+_WORKER = r"""
+import importlib, json, os, sys, traceback
+proto = os.fdopen(os.dup(1), "w")
+os.dup2(2, 1)  # anything the readers print goes to stderr, stdout carries only the protocol
+sys.path.insert(0, sys.argv[1])
+import test_fuzz_readers as T
+for line in sys.stdin:
+    req = json.loads(line)
+    try:
+        mod, name = req["func"].split(":")
+        res = T.read_or_reject(getattr(importlib.import_module(mod), name), req["path"], **req["kwargs"])
+        if req["check"]:
+            getattr(T, req["check"])(res)
+        out = {"ok": True}
+    except BaseException:
+        out = {"ok": False, "detail": traceback.format_exc()[-20000:]}
+    proto.write(json.dumps(out) + "\n")
+    proto.flush()
+"""
 
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child: never return into pytest
-        code, msg = 0, b""
-        try:
-            os.close(r)
-            res = read_or_reject(fn, *args, **kw)
-            if check is not None:
-                check(res)
-        except BaseException:  # noqa: BLE001 - report everything to the parent
-            code, msg = 2, traceback.format_exc().encode(errors="replace")
-        try:
-            os.write(w, msg[-20000:])
-        finally:
-            os._exit(code)
-    os.close(w)
-    chunks, t_end = [], DEADLINE_S + 5.0
-    import time
 
-    t0 = time.monotonic()
-    with os.fdopen(r, "rb") as fh:
-        while True:
-            left = t_end - (time.monotonic() - t0)
-            if left <= 0 or not select.select([fh], [], [], left)[0]:
-                os.kill(pid, signal.SIGKILL)
-                os.waitpid(pid, 0)
-                pytest.fail(f"reader hung for more than {t_end:g} s (child killed)")
-            data = fh.read1(65536)
-            if not data:
-                break
-            chunks.append(data)
-    _, status = os.waitpid(pid, 0)
-    detail = b"".join(chunks).decode(errors="replace")
-    if os.WIFSIGNALED(status):
-        pytest.fail(f"reader crashed the process: signal {os.WTERMSIG(status)} "
-                    f"({signal.Signals(os.WTERMSIG(status)).name})")
-    assert os.WEXITSTATUS(status) == 0, f"reader raised a non-GeorefError (or a bad result):\n{detail}"
+class NativeWorker:
+    """A separate interpreter that runs readers backed by native code (lazrs, GDAL/libtiff): an abort or a
+    segfault there fails the example (and the worker is restarted) instead of killing the test session.
+    (Not os.fork: lazrs' rayon thread pool in a forked child deadlocks.)"""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.proc = None
+        self.n = 0
+
+    def _start(self) -> None:
+        import subprocess
+        import sys
+
+        self.n += 1
+        self.err = open(self.log_dir / f"worker_{self.n}.stderr", "w+b")
+        self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, str(Path(__file__).parent)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.err,
+                                     env={**os.environ, "PROJ_NETWORK": "OFF"})
+
+    def _stderr_tail(self) -> str:
+        self.err.flush()
+        self.err.seek(0)
+        return self.err.read()[-3000:].decode(errors="replace")
+
+    def _kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.proc = None
+
+    def call(self, func: str, path: Path, check: str | None = None, **kwargs: Any) -> None:
+        """func "module:name"; check: name of a _check_* function of this module applied to the result."""
+        import select
+
+        if self.proc is None or self.proc.poll() is not None:
+            self._start()
+        req = json.dumps({"func": func, "path": str(path), "check": check, "kwargs": kwargs})
+        self.proc.stdin.write(req.encode() + b"\n")
+        self.proc.stdin.flush()
+        ready = select.select([self.proc.stdout], [], [], DEADLINE_S + 60.0)[0]  # + interpreter start
+        if not ready:
+            self._kill()
+            pytest.fail(f"{func}: reader hung (worker killed)")
+        line = self.proc.stdout.readline()
+        if not line:
+            rc = self.proc.wait()
+            tail = self._stderr_tail()
+            self.proc = None
+            what = f"signal {signal.Signals(-rc).name}" if rc < 0 else f"exit code {rc}"
+            pytest.fail(f"{func}: reader crashed the process ({what}); stderr tail:\n{tail}")
+        out = json.loads(line)
+        assert out["ok"], f"{func}: reader raised a non-GeorefError (or gave a bad result):\n{out['detail']}"
+
+    def close(self) -> None:
+        if self.proc is not None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(timeout=10)
+            except Exception:  # noqa: BLE001
+                self._kill()
+
+
+def count_chunks(path: Path) -> int:
+    from georef_fg.io.scans import iter_scan_chunks
+
+    return sum(len(c) for c in iter_scan_chunks(path, 500))
+
+
+@pytest.fixture(scope="module")
+def native(tmp_path_factory):
+    w = NativeWorker(tmp_path_factory.mktemp("worker"))
+    yield w
+    w.close()
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -455,6 +506,10 @@ def trajectory_seeds(fuzz_dir) -> dict[str, bytes]:
 # ---------------------------------------------------------------------------------------------------------
 # sanity of successful reads ("nothing silently wrong")
 # ---------------------------------------------------------------------------------------------------------
+def _check_rejected(result) -> None:
+    assert result is None, "a truncated file was read without an error"
+
+
 def _check_model(model) -> None:
     if model is None:
         return
@@ -565,22 +620,18 @@ def test_fuzz_describe_building_model(nrw_crop, cityjson_seeds, fuzz_dir, data):
 # ---------------------------------------------------------------------------------------------------------
 @fuzz_settings(40)
 @given(data=st.data())
-def test_fuzz_geotiff(tif_crop, fuzz_dir, data):
-    from georef_fg.io.dtm import describe_dtm, read_dtm
-
+def test_fuzz_geotiff(tif_crop, fuzz_dir, native, data):
     p = _write(fuzz_dir / "crop.tif", data.draw(mutate_bytes(tif_crop, text=False)))
-    read_or_reject_isolated(read_dtm, p, check=_check_dtm)
-    read_or_reject_isolated(describe_dtm, p)
+    native.call("georef_fg.io.dtm:read_dtm", p, check="_check_dtm")
+    native.call("georef_fg.io.dtm:describe_dtm", p)
 
 
 @pytest.mark.parametrize("keep", [0, 8, 300, 4096, 200_000, 2_000_000])
-def test_truncated_full_geotiff(data_dir, fuzz_dir, keep):
-    from georef_fg.io.dtm import describe_dtm, read_dtm
-
+def test_truncated_full_geotiff(data_dir, fuzz_dir, native, keep):
     p = _write(fuzz_dir / f"trunc_{keep}.tif",
                (data_dir / "dtm" / "slovenia_TM1_564_146_dtm1m.tif").read_bytes()[:keep])
-    assert read_or_reject(read_dtm, p) is None
-    read_or_reject(describe_dtm, p)
+    native.call("georef_fg.io.dtm:read_dtm", p, check="_check_rejected")
+    native.call("georef_fg.io.dtm:describe_dtm", p, check="_check_rejected")
 
 
 @fuzz_settings(50)
@@ -616,22 +667,18 @@ def test_fuzz_xyz_text(xyz_seed, fuzz_dir, data):
 # ---------------------------------------------------------------------------------------------------------
 @fuzz_settings(50)
 @given(data=st.data())
-def test_fuzz_laz(laz_crop, fuzz_dir, data):
-    from georef_fg.io.scans import describe_scan, iter_scan_chunks, read_scan
-
+def test_fuzz_laz(laz_crop, fuzz_dir, native, data):
     p = _write(fuzz_dir / "crop.laz", data.draw(mutate_bytes(laz_crop, text=False)))
-    read_or_reject_isolated(read_scan, p, require_gps_time=data.draw(st.booleans()), check=_check_scan)
-    read_or_reject_isolated(lambda q: sum(len(c) for c in iter_scan_chunks(q, 500)), p)
-    read_or_reject_isolated(describe_scan, p)
+    native.call("georef_fg.io.scans:read_scan", p, require_gps_time=data.draw(st.booleans()), check="_check_scan")
+    native.call("test_fuzz_readers:count_chunks", p)
+    native.call("georef_fg.io.scans:describe_scan", p)
 
 
 @pytest.mark.parametrize("keep", [0, 100, 227, 1000, 300_000])
-def test_truncated_full_laz(data_dir, fuzz_dir, keep):
-    from georef_fg.io.scans import describe_scan, read_scan
-
+def test_truncated_full_laz(data_dir, fuzz_dir, native, keep):
     p = _write(fuzz_dir / f"trunc_{keep}.laz", (data_dir / "pointcloud" / "autzen_trim.laz").read_bytes()[:keep])
-    assert read_or_reject(read_scan, p) is None
-    read_or_reject(describe_scan, p)
+    native.call("georef_fg.io.scans:read_scan", p, check="_check_rejected")
+    native.call("georef_fg.io.scans:describe_scan", p, check="_check_rejected")
 
 
 # ---------------------------------------------------------------------------------------------------------

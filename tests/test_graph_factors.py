@@ -197,7 +197,7 @@ def test_process_noise_forms():
                                [0.002, np.deg2rad(0.002), 0.005, np.deg2rad(0.005)], rtol=1e-12)
     assert np.count_nonzero(Q - np.diag(np.diagonal(Q))) == 0
     Qw = fac.process_noise_covariance(pn.model_copy(update={"form": "white_acceleration"}), 0.01)
-    assert Qw[0, 6] == pytest.approx(0.005 ** 2 / 0.01 * 0.01 ** 2 / 2)
+    assert Qw[0, 6] == pytest.approx(0.005 ** 2 / 0.01 * 0.01 ** 2 / 2)       # q dt^2 / 2, q = sigma_v^2 / dt
     assert np.all(np.linalg.eigvalsh(Qw) > 0)
 
 

@@ -70,13 +70,14 @@ def test_linear_gaussian_toy_equals_kalman_filter():
 
 def test_isam2_final_estimate_equals_batch_optimisation():
     scene = make_scene(K=15, sigma_points=0.02, pose_obs_sigma=(0.5, deg(2.0)))
-    # iSAM2 relinearises only variables whose delta exceeds the threshold: 0.01 leaves ~1e-5 m, 1e-4 ~2e-7 m
-    cfg = make_config(relinearize_threshold=1e-4)
+    # iSAM2 relinearises only variables whose delta exceeds the threshold: 0.01 leaves ~1e-5 m, 1e-5 ~1e-7 m
+    cfg = make_config(relinearize_threshold=1e-5)
     ctx = make_ctx(scene, cfg, t0=scene.truth_t[0] + 0.2)
-    filt = ISAM2Filter()
+    filt = ISAM2Filter(full_history=True)
     res = filt.run(scene.epochs, ctx)
-    graph = filt.isam.getFactorsUnsafe()
-    init = filt.isam.getLinearizationPoint()
+    isam = filt.run_data.backend.isam
+    graph = isam.getFactorsUnsafe()
+    init = isam.getLinearizationPoint()
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(1e-14)
     params.setAbsoluteErrorTol(1e-14)
@@ -123,21 +124,20 @@ def test_failure_becomes_incomplete_result(monkeypatch):
     ctx = make_ctx(scene, cfg)
     orig = GraphBuilder.motion_factor
 
-    def broken(self, k):
+    def broken(self, k, dt=None):
         # epoch 3: X(3) only seen through points on one plane (3 of 6 dof) and not linked to X(2)
         if k == 3:
             pb = np.random.default_rng(0).normal(0, 3, (10, 3))
             return fac.point_plane_factor(X(k), pb, np.tile([0.0, 0.0, 1.0], (10, 1)), np.zeros(10),
                                           np.full(10, 0.1))
-        return orig(self, k)
+        return orig(self, k, dt)
 
     monkeypatch.setattr(GraphBuilder, "motion_factor", broken)
     res = ISAM2Filter().run(scene.epochs, ctx)
     assert not res.complete and res.epochs == 3
     msg = res.diagnostics["error"]
     assert "epoch 3" in msg and "x3" in msg
-    # the failed update is inside the iSAM2, so it holds no smoothed solution any more
-    assert "smoothed" not in res.diagnostics
+    assert res.diagnostics["smoothed"].epochs == 3          # the graph of the epochs done
     np.testing.assert_allclose(res.positions, scene.truth_t[:3], atol=1e-9)   # no data: pure prediction
 
 

@@ -52,3 +52,9 @@ def test_report_of_a_short_pipeline_run(tmp_path):
     centre = traj[:, 1:4].mean(axis=0)
     xyz = np.column_stack([all_las.x, all_las.y, all_las.z])
     assert np.median(np.linalg.norm(xyz[:, :2] - centre[:2], axis=1)) < 60.0   # around the street, project CRS
+    # the re-assignment at the estimated poses is kept per epoch (n_planes, constraint flag) for rebuilds
+    a = np.loadtxt(out / "clouds" / "iekf_assignment.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert a.shape == (summary["estimators"]["iekf"]["epochs"], 4)
+    np.testing.assert_allclose(a[:, 0], traj[:, 0], atol=1e-6)
+    assert a[:, 3].sum() == 0                            # no constraint facade configured
+    assert build_report(out) == path                     # rebuilt from the files (clouds read back)

@@ -61,3 +61,33 @@ def test_table_5_1_urban_canyon_full_dataset(tmp_path, monkeypatch):
     assert info["trajectory_length_m"] == pytest.approx(length, rel=0.2)
     assert info["captured_points_median"] == pytest.approx(cap, rel=0.2)
     assert info["subsampled_points_median"] == pytest.approx(sub, rel=0.2)
+
+
+def test_constraint_facade_seen_for_first_19_s():
+    """The west facade UC_W00_wall0 (parallel to the street) is scanned from the start until ~19 s."""
+    from georef_fg.conventions import euler_to_matrix
+    from georef_fg.sim.world import polygon_normal
+
+    path = SCEN / "urban_canyon_riegl.toml"
+    cfg = load_scenario(path)
+    frame = make_local_frame(cfg.simulation.frame.crs, cfg.simulation.frame.origin)
+    w = S.build_world(cfg, cfg.seed, path, frame)
+    tr = S.build_trajectory(cfg, cfg.seed, w, frame, path)
+    f = next(s for s in w.surfaces if s.id == w.constraint_facades[0])
+    n = polygon_normal(f.polygon)
+    e = (f.polygon[1] - f.polygon[0]) / np.linalg.norm(f.polygon[1] - f.polygon[0])
+    L = np.linalg.norm(f.polygon[1] - f.polygon[0])
+    caster = RayCaster(w.true_vertices, w.true_triangles)
+    scanners = [SimScanner.from_config(i, s) for i, s in enumerate(cfg.simulation.scanners)]
+
+    def on_facade(t_s: float) -> int:
+        k = int(round(t_s * cfg.simulation.platform.rate_hz))
+        res = measure_epoch(caster, scanners, tr.t[k], tr.theta[k], S.rng_for(cfg.seed, "scan", k))
+        pb = np.concatenate([p @ sc.R_bs.T + sc.t_bs for sc, (p, _) in zip(scanners, res)])
+        pw = pb @ euler_to_matrix(tr.theta[k]).T + tr.t[k]
+        u = (pw - f.polygon[0]) @ e
+        return int(np.sum((np.abs((pw - f.polygon[0]) @ n) < 0.3) & (u > 0) & (u < L)))
+
+    assert all(on_facade(t) > 300 for t in (0.5, 5.0, 10.0))
+    assert on_facade(17.0) > 20
+    assert on_facade(21.0) == 0 and on_facade(24.0) == 0

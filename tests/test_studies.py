@@ -179,3 +179,48 @@ def test_resume_after_kill(pool_run, tmp_path):
     for p, run_id in finished.items():                     # finished tasks were not run again
         assert json.loads(p.read_text())["run_id"] == run_id
     assert _numbers(res4.rows) == _numbers(res.rows)
+
+
+class _FakeExecutor:
+    """Records the submitted tasks and finishes each with a task.json of known numbers (no simulation)."""
+
+    def __init__(self):
+        self.submitted = []
+
+    def submit(self, fn, task):
+        from concurrent.futures import Future
+
+        from georef_fg.io.results import atomic_write_text
+
+        self.submitted.append(task)
+        row = {"variant": task["variant"], "realisation": task["realisation"], "seed": task["seed"],
+               "estimator": "lkf", **{f"swept.{k}": v for k, v in task["swept"].items()},
+               **{k: float(task["seed"] % 97) for k in NUMBERS}, "runtime_s": 1.0, "error": None}
+        atomic_write_text(Path(task["task_dir"]) / TASK_FILE,
+                          json.dumps({"task": {}, "rows": [row], "error": None, "run_id": "x", "pid": 0}))
+        f = Future()
+        f.set_result({})
+        return f
+
+
+def test_identical_runs_are_run_once(tmp_path):
+    """A one-at-a-time sweep through the scenario's own value duplicates the base run: it is run once and
+    its rows are copied, relabelled with the variant and the swept value."""
+    text = (STUDY.replace('[variants.tight]\n"estimation.measurement.sigma_ls_model_m" = 0.1\n', "")
+            .replace("epochs = 8\n", 'epochs = 8\nsweep_mode = "one_at_a_time"\n')
+            + '\n[sweeps]\n"estimation.measurement.sigma_ls_model_m" = [0.1, 0.2]\n'
+            '"estimation.measurement.sigma_ls_dtm_m" = [0.3, 0.6]\n')
+    study = load_study(_write(tmp_path, text))
+    assert len(study.variants) == 4                        # 0.2 and 0.3 are the scenario's values: same run
+    ex = _FakeExecutor()
+    res = run_study(study.path, tmp_path / "out", ex)
+    assert len(ex.submitted) == 3 * 3                      # 3 distinct runs x 3 realisations
+    assert res.executed == 9 and len(res.rows) == 12
+    by = {(r["variant"], r["seed"]): r for r in res.rows}
+    for seed in study.seeds():
+        a = by[("base__sigma_ls_model_m=0.2", seed)]
+        b = by[("base__sigma_ls_dtm_m=0.3", seed)]
+        assert a["rmse_3d"] == b["rmse_3d"]
+        assert a["swept.estimation.measurement.sigma_ls_model_m"] == 0.2
+        assert b["swept.estimation.measurement.sigma_ls_dtm_m"] == 0.3
+        assert "swept.estimation.measurement.sigma_ls_model_m" not in b

@@ -68,7 +68,10 @@ def bench(scenario: Path, estimators: list[str], repeats: int, epochs: int | Non
             print(f"run seed={entry['seed']} repeat={r}: " + ", ".join(
                 f"{n} {e['runtime_s']:.2f}s" for n, e in entry["estimators"].items()
                 if isinstance(e.get("runtime_s"), (int, float))), file=sys.stderr)
-    return {"scenario": str(scenario), "estimators": estimators, "repeats": repeats, "epochs": epochs,
+    from georef_fg.pipeline import git_revision, versions
+
+    return {"scenario": str(scenario), "estimators": estimators, "git_revision": git_revision(),
+            "versions": versions(), "repeats": repeats, "epochs": epochs,
             "seeds": [sc.seed if s is None else s for s in seeds], "runs": runs, "aggregate": aggregate(runs)}
 
 
@@ -100,7 +103,9 @@ def aggregate(runs: list[dict]) -> dict:
                 va, vb = (ea.get("rmse_m") or {}).get(ax), (eb.get("rmse_m") or {}).get(ax)
                 if isinstance(va, (int, float)) and isinstance(vb, (int, float)) and vb > 0:
                     rm[ax].append(va / vb)
-        agg["ratios"][f"{a}/{b}"] = {"runtime": _median(rt), "rmse": {ax: _median(v) for ax, v in rm.items()}}
+        agg["ratios"][f"{a}/{b}"] = {"runtime": _median(rt), "rmse": {ax: _median(v) for ax, v in rm.items()},
+                                     "rmse_max": {ax: max(v) if v else None for ax, v in rm.items()},
+                                     "runs": len(rt)}
     return agg
 
 
@@ -120,10 +125,12 @@ def format_table(result: dict) -> str:
                      + "".join(_fmt(None if rm[a] is None else 100 * rm[a], '.2f', 8) for a in AXES)
                      + _fmt(e["nees_share_95_median"], ".2f", 8))
     if agg["ratios"]:
-        lines += ["", f"{'ratio (same run)':<20}{'runtime':>9}{'E':>8}{'N':>8}{'U':>8}{'3D':>8}"]
+        lines += ["", f"{'ratio (same run)':<20}{'runtime':>9}{'E':>8}{'N':>8}{'U':>8}{'3D':>8}"
+                      f"{'E max':>8}{'N max':>8}{'U max':>8}{'3D max':>8}   (median; max over runs)"]
         for k, v in agg["ratios"].items():
             lines.append(f"{k:<20}{_fmt(v['runtime'], '.2f', 9)}"
-                         + "".join(_fmt(v["rmse"][a], ".2f", 8) for a in AXES))
+                         + "".join(_fmt(v["rmse"][a], ".2f", 8) for a in AXES)
+                         + "".join(_fmt(v["rmse_max"][a], ".2f", 8) for a in AXES))
     lines.append(f"preprocessing (median): {agg['preprocess_s_median']:.2f} s")
     return "\n".join(lines)
 

@@ -88,13 +88,15 @@ def main() -> None:
         t = time.perf_counter()
         res = est.run(epochs, ctx)
         wall = time.perf_counter() - t
-        out[name] = {"epochs": res.epochs, "wall_s": wall, "ms_per_epoch": 1e3 * wall / a.epochs,
+        extra = float(res.diagnostics.get("smoothing_s", 0.0))
+        out[name] = {"epochs": res.epochs, "wall_s": wall, "runtime_s": res.runtime_s, "smoothing_s": extra, "ms_per_epoch": 1e3 * wall / a.epochs,
                      "realtime_factor": duration / wall, "mean_iterations": float(np.mean(res.iterations)),
                      "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                      "complete": res.complete}
         print(f"{name:10s} {res.epochs} epochs  {wall:7.2f} s  {1e3 * wall / a.epochs:6.3f} ms/epoch  "
               f"realtime x{duration / wall:6.1f}  iterations {np.mean(res.iterations):.2f}  "
-              f"maxRSS {out[name]['max_rss_mb']:.0f} MB")
+              f"maxRSS {out[name]['max_rss_mb']:.0f} MB | runtime_s {res.runtime_s:.2f} "
+              f"({1e3 * res.runtime_s / a.epochs:.3f} ms/epoch, x{duration / res.runtime_s:.1f}) + smoothed {extra:.2f} s")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(out, fh, indent=1)

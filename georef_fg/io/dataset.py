@@ -98,8 +98,13 @@ class Dataset:
     def n_epochs(self) -> int:
         return int(len(self.epoch_times_s))
 
-    def iter_epochs(self, epochs: int | None = None, chunk_size: int = 200_000) -> Iterator[RawEpoch]:
-        """Stream the epochs (the first `epochs` of them) from the scan files; memory: one chunk per scanner."""
+    def iter_epochs(self, epochs: int | None = None, chunk_size: int = 200_000,
+                    with_gps_time: bool = False) -> Iterator[RawEpoch]:
+        """Stream the epochs (the first `epochs` of them) from the scan files; memory: one chunk per scanner.
+
+        Each RawEpoch holds points_s (N,3) float64 (scanner frame of each point's scanner), scanner_id (N,)
+        int32 and, with_gps_time, gps_time (N,) s (else None). Epochs without points have N = 0.
+        """
         K = self.n_epochs if epochs is None else min(int(epochs), self.n_epochs)
         if K <= 0:
             return
@@ -117,11 +122,12 @@ class Dataset:
                     parts_p.append(p), parts_s.append(sid), parts_t.append(t)
                     pending[i] = next(s, None)
             if parts_p:
-                P = np.concatenate(parts_p)
-                S = np.concatenate(parts_s)
-                T = np.concatenate(parts_t)
+                P = np.concatenate(parts_p) if len(parts_p) > 1 else parts_p[0]
+                S = np.concatenate(parts_s) if len(parts_s) > 1 else parts_s[0]
+                T = (np.concatenate(parts_t) if len(parts_t) > 1 else parts_t[0]) if with_gps_time else None
             else:
-                P, S, T = np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros(0)
+                P, S = np.zeros((0, 3)), np.zeros(0, dtype=np.int32)
+                T = np.zeros(0) if with_gps_time else None
             yield RawEpoch(k, float(times[k]), P, S, T)
         for s in streams:
             s.close()
@@ -156,7 +162,7 @@ def _epoch_stream(path: Path, sid_default: int, times: FloatArray, t_end: float,
         starts = np.r_[0, cuts]
         ends = np.r_[cuts, len(k)]
         for a, b in zip(starts, ends):
-            yield int(k[a]), (P[a:b], np.asarray(sid[a:b], dtype=np.int64), t[a:b])
+            yield int(k[a]), (P[a:b].copy(), np.asarray(sid[a:b], dtype=np.int32), t[a:b].copy())
 
 
 # ------------------------------------------------------------------------------------------------ reading

@@ -227,9 +227,41 @@ def _check_laz_chunk_table(path: Path, header) -> None:
                         f"in {size - start} bytes", path)
 
 
+def _check_las_header(path: Path) -> None:
+    """Bounds of the raw LAS header counts before laspy parses them: laspy loops over a corrupt
+    `number_of_vlrs` (up to 4e9 empty records, a hang) and trusts the EVLR count and offset."""
+    import struct
+
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(375)
+    if len(head) < 227 or head[:4] != b"LASF":
+        raise DataError(f"not a LAS/LAZ file (no 'LASF' signature or header shorter than 227 bytes, "
+                        f"{size} bytes)", path)
+    minor = head[25]
+    header_size, offset_points, n_vlrs = struct.unpack_from("<HII", head, 94)
+    if not 227 <= header_size <= min(size, offset_points):
+        raise DataError(f"broken LAS header: header size {header_size}, point data at {offset_points}, "
+                        f"file {size} bytes", path)
+    if offset_points > size:
+        raise DataError(f"truncated LAS/LAZ file: point data at byte {offset_points} of {size}", path)
+    if n_vlrs * 54 > offset_points - header_size:
+        raise DataError(f"broken LAS header: {n_vlrs} VLRs cannot fit in the "
+                        f"{offset_points - header_size} bytes before the point data", path)
+    if minor >= 4 and len(head) >= 247:
+        start_evlr, n_evlrs = struct.unpack_from("<QI", head, 235)
+        if n_evlrs and (start_evlr > size or n_evlrs * 60 > size - start_evlr):
+            raise DataError(f"broken LAS header: {n_evlrs} EVLRs at byte {start_evlr} of a {size}-byte file",
+                            path)
+
+
 def _open_las(path: Path):
     import laspy
 
+    try:
+        _check_las_header(path)
+    except OSError as exc:
+        raise DataError(f"cannot read LAS/LAZ file: {exc}", path) from exc
     try:
         reader = laspy.open(str(path))
     except Exception as exc:  # laspy/lazrs raise many types (LaspyException, LazrsError, OSError, ...)

@@ -224,6 +224,70 @@ class PolygonIndex:
         self._ax, self._ay = self.a[:, 0].copy(), self.a[:, 1].copy()
         self._bx, self._by = self.b[:, 0].copy(), self.b[:, 1].copy()
         self.edge_start = np.concatenate([[0], np.cumsum(counts)])
+        self._build_convex(facades)
+
+    def _build_convex(self, facades: list[Any]) -> None:
+        """Half-planes of the convex facades without holes: `half_w` (F,K,3), `half_c` (F,K) with the signed
+        in-plane distance of the projection of p to edge k, inward positive, = half_w[f,k].p - half_c[f,k]
+        (world frame; padding rows: 0, -1e300); `convex` (F,) bool. For those facades the projection lies in
+        the polygon eroded by b exactly when min_k of these distances >= b (erosion of a convex polygon is
+        the intersection of its inward-shifted edge half-planes)."""
+        F = len(facades)
+        convex = np.zeros(F, dtype=bool)
+        rows: list[tuple[np.ndarray, np.ndarray]] = []
+        for i, f in enumerate(facades):
+            e0, e1 = self.edge_start[i], self.edge_start[i + 1]
+            if f.holes or e1 - e0 < 3:
+                continue
+            a, b = self.a[e0:e1], self.b[e0:e1]
+            e = b - a
+            ln = np.hypot(e[:, 0], e[:, 1])
+            if np.any(ln <= 1e-9):
+                continue
+            area2 = float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+            turn = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)   # edge k x edge k+1
+            sgn = 1.0 if area2 > 0 else -1.0
+            ang = np.arctan2(turn, e[:, 0] * np.roll(e[:, 0], -1) + e[:, 1] * np.roll(e[:, 1], -1))
+            if area2 == 0 or np.any(turn * sgn < -1e-12 * ln * np.roll(ln, -1)) or \
+                    abs(abs(ang.sum()) - 2 * np.pi) > 1e-6:
+                continue
+            w2 = sgn * np.column_stack([-e[:, 1], e[:, 0]]) / ln[:, None]        # inward unit normals (u, v)
+            c2 = np.einsum("ij,ij->i", w2, a)
+            w3 = w2[:, :1] * self.u[i] + w2[:, 1:] * self.v[i]
+            rows.append((np.full(1, i), np.column_stack([w3, c2 + w3 @ self.origin[i]])))
+            convex[i] = True
+        K = max((r[1].shape[0] for r in rows), default=1)
+        self.half_w = np.zeros((F, K, 3))
+        self.half_c = np.full((F, K), -1e300)
+        for (i,), wc in rows:
+            self.half_w[i, :len(wc)] = wc[:, :3]
+            self.half_c[i, :len(wc)] = wc[:, 3]
+        self.convex = convex
+        self.all_convex = bool(convex.all())
+
+    def min_edge_distance(self, points_w: FloatArray, facade_idx: np.ndarray) -> FloatArray:
+        """(N,) min over the edges of the signed in-plane distance (m, inward positive) of the projection of
+        points_w (N,3) for convex facades facade_idx (N,) (see _build_convex); >= 0 inside the polygon,
+        <= 0 outside, where its negative is a lower bound of the distance to the polygon."""
+        sd = np.einsum("ij,ikj->ik", points_w, np.take(self.half_w, facade_idx, axis=0))
+        sd -= np.take(self.half_c, facade_idx, axis=0)
+        return sd.min(axis=1)
+
+    def inside_fast(self, points_w: FloatArray, facade_idx: np.ndarray, buffer_m: float) -> np.ndarray:
+        """`inside` by the half-planes for convex facades (the general test for the others)."""
+        fi = np.asarray(facade_idx, dtype=np.int64)
+        if fi.size == 0:
+            return np.zeros(0, dtype=bool)
+        if self.all_convex:
+            return self.min_edge_distance(points_w, fi) >= buffer_m
+        cv = self.convex[fi]
+        out = np.zeros(fi.size, dtype=bool)
+        k = np.flatnonzero(cv)
+        out[k] = self.min_edge_distance(np.take(points_w, k, axis=0), fi[k]) >= buffer_m
+        k = np.flatnonzero(~cv)
+        if k.size:
+            out[k] = self.inside(np.take(points_w, k, axis=0), fi[k], buffer_m)
+        return out
 
     def inside(self, points_w: FloatArray, facade_idx: np.ndarray, buffer_m: float) -> np.ndarray:
         """(N,) bool: projection of points_w (N,3) onto the plane of facade_idx (N,) lies inside that
@@ -242,6 +306,24 @@ class PolygonIndex:
             has = np.flatnonzero(ne > 0)
             out[has] = self.inside(P[has], fi[has], buffer_m)
             return out
+        odd, d2min = self.edge_stats(pu, pv, fi, need_distance=buffer_m > 0)
+        if buffer_m <= 0:
+            return odd
+        return odd & (d2min >= buffer_m * buffer_m)
+
+    def plane_coordinates(self, points_w: FloatArray, facade_idx: np.ndarray) -> tuple[FloatArray, FloatArray]:
+        """(u, v) (N,) coordinates of points_w (N,3) projected onto the planes of facade_idx (N,), metres."""
+        rel = points_w - np.take(self.origin, facade_idx, axis=0)
+        return (np.einsum("ij,ij->i", rel, np.take(self.u, facade_idx, axis=0)),
+                np.einsum("ij,ij->i", rel, np.take(self.v, facade_idx, axis=0)))
+
+    def edge_stats(self, pu: FloatArray, pv: FloatArray, facade_idx: np.ndarray, need_distance: bool = True
+                   ) -> tuple[np.ndarray, FloatArray | None]:
+        """(inside (N,) bool by the even-odd rule, squared distance (N,) m^2 to the nearest edge of the facade's
+        rings, or None without need_distance) for plane coordinates pu, pv (N,) of facade_idx (N,); every
+        facade must have edges."""
+        fi = facade_idx
+        ne = self.edge_count[fi]
         total = int(ne.sum())
         pair_start = np.cumsum(ne) - ne
         pe = np.arange(total) + np.repeat(self.edge_start[fi] - pair_start, ne)
@@ -253,8 +335,8 @@ class PolygonIndex:
         x_cross = ax + (y - ay) * ex / np.where(straddle, ey, 1.0)
         crossing = straddle & (x < x_cross)
         odd = (np.add.reduceat(crossing.astype(np.int32), pair_start) & 1) == 1
-        if buffer_m <= 0:
-            return odd
+        if not need_distance:
+            return odd, None
         # squared distance to the nearest edge; in-place arithmetic: fresh large temporaries cost page faults
         len2 = ex * ex
         len2 += ey * ey
@@ -272,8 +354,212 @@ class PolygonIndex:
         dx *= dx
         dy *= dy
         dx += dy
-        d2min = np.minimum.reduceat(dx, pair_start)
-        return odd & (d2min >= buffer_m * buffer_m)
+        return odd, np.minimum.reduceat(dx, pair_start)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# nearest facade without a BVH query
+# --------------------------------------------------------------------------------------------------------------
+#: Cell size (m) of the FacadeGrid (enlarged so that the grid has at most _MAX_GRID_CELLS cells).
+GRID_CELL_M = 0.5
+_MAX_GRID_CELLS = 4_000_000
+
+
+class FacadeGrid:
+    """The nearest-facade decision of `BuildingModel.closest_facade` where it can matter, from a 2-D grid.
+
+    The assigner only keeps a point if the facade nearest to it (distance to the facade's mesh, open3d) passes
+    the gate, |s| <= max_gate_m, and contains the point's projection (eroded polygon). Then the point is at most
+    max_gate_m + r_f from that facade's mesh (r_f: largest distance of the facade's vertices from its plane),
+    so only facades within the reach R = max_gate_m + 2 r_max + 2 tol of a point can be its kept nearest
+    facade (tol bounds open3d's float32 error). Every cell of an (x, y) grid lists the facades that come
+    within R (+ half the cell diagonal) of it:
+      * none: the point can keep no facade (facade_idx -1);
+      * one: it is the nearest facade whenever the point can keep it (facade_idx = that one);
+      * several: distances of the point to each candidate's polygon in its plane, sqrt(s^2 + e^2) (e: in-plane
+        distance to the polygon, 0 inside; equal to the mesh distance within r_f), give the nearest; where a
+        second candidate is within 2 r_max + 2 tol of it and one of the near ones contains the projection
+        (corners, coincident party walls), open3d decides, exactly as the reference path does.
+    Facades whose triangulation does not cover their polygon (earcut fell back to a fan) always go to open3d.
+    Results are those of the open3d query for every point the assigner can keep (tests compare both paths).
+    """
+
+    def __init__(self, model: Any, poly: PolygonIndex, kinds: tuple[str, ...], max_gate_m: float,
+                 buffer_m: float, cell_m: float = GRID_CELL_M) -> None:
+        self.model = model
+        self.buffer_m = float(buffer_m)
+        self.max_gate_m = float(max_gate_m)
+        self.kinds = kinds
+        self.poly = poly
+        facades = list(model.facades)
+        F = len(facades)
+        V, T, TF = model.mesh()
+        kind_ok = np.array([f.kind in kinds for f in facades], dtype=bool)
+        tri_ok = kind_ok[TF] if len(TF) else np.zeros(0, dtype=bool)
+        T, TF = T[tri_ok], TF[tri_ok]
+        has_tri = np.zeros(F, dtype=bool)
+        has_tri[TF] = True
+        use = np.flatnonzero(has_tri & (poly.edge_count > 0))
+        n, d = poly.normals, poly.d
+        # r_f from the mesh vertices; coverage: triangle areas projected on the plane vs the polygon area
+        r = np.zeros(F)
+        area_t = np.zeros(F)
+        if len(T):
+            for k in range(3):
+                np.maximum.at(r, TF, np.abs(np.einsum("ij,ij->i", V[T[:, k]], n[TF]) - d[TF]))
+            a, b, c = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
+            cr = np.cross(b - a, c - a)
+            np.add.at(area_t, TF, 0.5 * np.abs(np.einsum("ij,ij->i", cr, n[TF])))
+        area_f = np.array([f.area_m2 for f in facades]) if F else np.zeros(0)
+        self.irregular = np.zeros(F, dtype=bool)
+        self.irregular[use] = np.abs(area_t[use] - area_f[use]) > 1e-6 * np.maximum(area_f[use], 1.0)
+        r_max = float(r[use].max()) if use.size else 0.0
+        if use.size:
+            off = np.round(0.5 * (V.min(axis=0) + V.max(axis=0)))
+            ext = float(np.abs(V - off).max()) + max_gate_m
+        else:
+            ext = 0.0
+        self.tol_m = 1e-4 + 1e-5 * ext                   # >> open3d's float32 error at |x| <= ext
+        self.ambiguity_m = 2.0 * r_max + 2.0 * self.tol_m
+        self.reach_m = float(max_gate_m) + self.ambiguity_m + 1e-6
+        self.n_facades = F
+        self.n_used = int(use.size)
+        if not use.size:
+            self.nx = self.ny = 1
+            self.x0 = self.y0 = 0.0
+            self.cell_m = float(cell_m)
+            self.single = np.full(1, -1, dtype=np.int64)
+            self.special = np.zeros(F, dtype=bool)
+            self.start = np.zeros(2, dtype=np.int64)
+            self.cell_facades = np.zeros(0, dtype=np.int64)
+            return
+        rings = [np.asarray(facades[i].polygon, dtype=float)[:, :2] for i in use]
+        allxy = np.vstack(rings)
+        lo, hi = allxy.min(axis=0), allxy.max(axis=0)
+        # reach of a cell centre: R + half a diagonal + the xy offset of the plane's polygon from the vertices
+        margin = self.reach_m + 2.0 * r_max + 1e-6
+        span = hi - lo + 2.0 * margin
+        cell = max(float(cell_m), float(np.sqrt(span[0] * span[1] / _MAX_GRID_CELLS)))
+        pad = margin + 2.0 * cell + cell          # an empty ring of cells: clipped far points find nothing
+        self.x0, self.y0 = float(lo[0] - pad), float(lo[1] - pad)
+        self.nx = int(np.ceil((hi[0] - lo[0] + 2 * pad) / cell)) + 1
+        self.ny = int(np.ceil((hi[1] - lo[1] + 2 * pad) / cell)) + 1
+        self.cell_m = cell
+        thr = margin + cell * np.sqrt(0.5)
+        cells_l, fac_l = [], []
+        for i, ring in zip(use, rings):
+            ix0, iy0 = np.floor((ring.min(axis=0) - thr - [self.x0, self.y0]) / cell).astype(int)
+            ix1, iy1 = np.floor((ring.max(axis=0) + thr - [self.x0, self.y0]) / cell).astype(int)
+            IX, IY = np.meshgrid(np.arange(ix0, ix1 + 1), np.arange(iy0, iy1 + 1))
+            IX, IY = IX.ravel(), IY.ravel()
+            if not self.irregular[i]:
+                cx = self.x0 + (IX + 0.5) * cell
+                cy = self.y0 + (IY + 0.5) * cell
+                A, B = ring, np.roll(ring, -1, axis=0)
+                ex, ey = (B - A)[:, 0], (B - A)[:, 1]
+                l2 = ex * ex + ey * ey
+                l2[l2 <= 0] = 1.0
+                dx, dy = cx[:, None] - A[:, 0], cy[:, None] - A[:, 1]
+                t = np.clip((dx * ex + dy * ey) / l2, 0.0, 1.0)
+                dmin = np.sqrt(((dx - t * ex) ** 2 + (dy - t * ey) ** 2).min(axis=1))
+                strad = (A[:, 1] > cy[:, None]) != (B[:, 1] > cy[:, None])
+                xc = A[:, 0] + (cy[:, None] - A[:, 1]) * ex / np.where(strad, ey, 1.0)
+                inside = ((strad & (cx[:, None] < xc)).sum(axis=1) % 2) == 1
+                keep = inside | (dmin <= thr)
+                IX, IY = IX[keep], IY[keep]
+            cells_l.append(IY * self.nx + IX)
+            fac_l.append(np.full(IX.size, i, dtype=np.int64))
+        cells = np.concatenate(cells_l)
+        fac = np.concatenate(fac_l)
+        o = np.argsort(cells, kind="stable")
+        cells, fac = cells[o], fac[o]
+        n_cells = self.nx * self.ny
+        cnt = np.bincount(cells, minlength=n_cells)
+        self.start = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+        self.cell_facades = fac
+        single = np.full(n_cells, -1, dtype=np.int64)
+        one = cnt == 1
+        single[one] = fac[self.start[:-1][one]]
+        single[cnt > 1] = -2
+        irr_cells = np.unique(cells[self.irregular[fac]])
+        single[irr_cells] = -2                     # irregular facades: always through the pair test + open3d
+        self.special = self.irregular | ~poly.convex
+        single[np.unique(cells[self.special[fac]])] = -2      # ... and so are non-convex ones
+        self.single = single
+        if self.irregular.any():
+            log.debug("%d facades with a triangulation that does not cover the polygon: open3d decides near them",
+                      int(self.irregular.sum()))
+
+    def _open3d_nearest(self, points_w: FloatArray) -> np.ndarray:
+        """facade_idx (N,) of `BuildingModel.closest_facade` (same scene and query, without its bookkeeping)
+        for finite world points (N,3)."""
+        scene, _, TF, off = self.model._scene(self.kinds)
+        from georef_fg._o3d import o3d
+
+        ans = scene.compute_closest_points(o3d.core.Tensor((points_w - off).astype(np.float32)))
+        return TF[ans["primitive_ids"].numpy().astype(np.int64)]
+
+    def cells(self, points_w: FloatArray) -> np.ndarray:
+        """(N,) grid cell of world points (N,3); far points get an (empty) border cell."""
+        ij = np.floor((points_w[:, :2] - (self.x0, self.y0)) * (1.0 / self.cell_m))
+        np.clip(ij, 0.0, (self.nx - 1, self.ny - 1), out=ij)
+        return (ij[:, 1] * self.nx + ij[:, 0]).astype(np.int64)
+
+    def nearest(self, points_w: FloatArray) -> tuple[np.ndarray, int, int]:
+        """(facade_idx (N,) -- the open3d nearest facade wherever the assigner could keep the point, -1 where it
+        cannot --, points through the pair test, points sent to open3d) for finite world points (N,3)."""
+        cell = self.cells(points_w)
+        fi = self.single[cell]
+        multi = np.flatnonzero(fi == -2)
+        if not multi.size:
+            return fi, 0, 0
+        fi[multi] = -1
+        c = cell[multi]
+        cnt = self.start[c + 1] - self.start[c]
+        total = int(cnt.sum())
+        first = np.cumsum(cnt) - cnt
+        pt = np.repeat(np.arange(multi.size), cnt)
+        fac = self.cell_facades[np.arange(total) + np.repeat(self.start[c] - first, cnt)]
+        pp = np.take(points_w, np.take(multi, pt), axis=0)
+        poly = self.poly
+        s = np.einsum("ij,ij->i", pp, np.take(poly.normals, fac, axis=0)) - np.take(poly.d, fac)
+        a = np.abs(s)
+        k = np.flatnonzero(a <= self.reach_m)
+        if not k.size:
+            return fi, int(multi.size), 0
+        pt, fac, pp, a = pt[k], fac[k], np.take(pp, k, axis=0), a[k]
+        special = self.special[fac]
+        mn = poly.min_edge_distance(pp, fac)
+        # a pair the assigner could keep: projection in the eroded polygon and |s| <= max_gate_m; its distance
+        # is then |s| exactly; for the others sqrt(s^2 + max(0, -mn)^2) is a lower bound of the distance
+        keep = (mn >= self.buffer_m) & (a <= self.max_gate_m) & ~special
+        e = np.maximum(-mn, 0.0)
+        lb = np.sqrt(a * a + e * e)
+        n_pt = multi.size
+        best = np.full(n_pt, np.inf)
+        np.minimum.at(best, pt, np.where(keep, a, np.inf))
+        has = np.isfinite(best)
+        # the best keepable pair of each point (smallest |s|; ties are ambiguous anyway)
+        is_b = keep & (a == best[pt])
+        bpair = np.full(n_pt, -1, dtype=np.int64)
+        bpair[pt[is_b][::-1]] = np.flatnonzero(is_b)[::-1]        # first such pair per point
+        rivals = np.zeros(n_pt, dtype=np.int64)
+        np.add.at(rivals, pt, (lb <= best[pt] + self.ambiguity_m).astype(np.int64))
+        # a pair the point cannot keep but that is certainly nearer (projection inside: distance |s|) than
+        # its best keepable one: the point's nearest facade is not keepable, it is rejected
+        closer = np.full(n_pt, np.inf)
+        np.minimum.at(closer, pt, np.where(~keep & (mn >= 0.0), a, np.inf))
+        has &= ~(closer + self.ambiguity_m < best)
+        spec = np.zeros(n_pt, dtype=bool)
+        spec[pt[special]] = True
+        amb = (has & (rivals > 1)) | spec
+        ok = np.flatnonzero(has & ~amb)
+        fi[multi[ok]] = fac[bpair[ok]]
+        q = multi[np.flatnonzero(amb)]
+        n_o3d = int(q.size)
+        if n_o3d:
+            fi[q] = self._open3d_nearest(np.take(points_w, q, axis=0))
+        return fi, int(multi.size), n_o3d
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -305,7 +591,9 @@ class PlaneAssigner:
     """
 
     def __init__(self, model: Any, dtm: Any | None, cfg: AssignmentConfig, noise: MeasurementNoise,
-                 constraint_facades: tuple[str, ...] = ()) -> None:
+                 constraint_facades: tuple[str, ...] = (), *, nearest: str = "grid") -> None:
+        if nearest not in ("grid", "open3d"):
+            raise ValueError(f"nearest must be 'grid' or 'open3d', got {nearest!r}")
         self.model = model
         self.dtm = dtm if cfg.use_dtm else None
         self.cfg = cfg
@@ -328,6 +616,14 @@ class PlaneAssigner:
         self._poly = PolygonIndex(facades)
         self.last_stats = AssignmentStats()
         self._cell_cache: tuple[np.ndarray, FloatArray, FloatArray] | None = None
+        self.nearest = nearest
+        self._grid: FacadeGrid | None = None
+        if self._has_facades:
+            # warm-up: open3d import and BVH now, not inside the first (timed) assign() call
+            model.prepare_closest(self._kinds)
+            if nearest == "grid":
+                self._grid = FacadeGrid(model, self._poly, self._kinds, cfg.max_gate_m, cfg.polygon_buffer_m)
+        self._dtm_quads = self._dtm_index() if self.dtm is not None else None
 
     @classmethod
     def from_config(cls, model: Any, dtm: Any | None, config: Any) -> "PlaneAssigner":
@@ -350,6 +646,52 @@ class PlaneAssigner:
             cd_all[todo] = np.asarray(cd, dtype=float).reshape(-1)
             done[todo] = True
         return cn_all[cells], cd_all[cells]
+
+    # ---- DTM cells ---------------------------------------------------------------------------------------------
+    def _dtm_index(self) -> tuple | None:
+        """For a DTM on a project grid (nodes not the regular world grid): an affine world xy -> (col, row)
+        guess and the cell validity, for `_dtm_cell_id`; None for a regular world grid (DTM.cell_id is cheap)."""
+        nodes = getattr(self.dtm, "nodes", None)
+        if nodes is None:
+            return None
+        ny, nx = self.dtm.shape
+        XY = np.ascontiguousarray(np.asarray(nodes, dtype=float)[..., :2].reshape(-1, 2))
+        rr, cc = np.divmod(np.arange(ny * nx), nx)
+        ctr = XY.mean(axis=0)
+        A = np.column_stack([XY - ctr, np.ones(len(XY))])
+        M, *_ = np.linalg.lstsq(A, np.column_stack([cc, rr]).astype(float), rcond=None)
+        ok = np.isfinite(np.asarray(self.dtm.heights, dtype=float))
+        valid = (ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]).ravel()
+        # orientation of the cells (+1: nodes (r,c) -> (r,c+1) -> (r+1,c+1) counter-clockwise in world xy)
+        e1, e2 = XY[1] - XY[0], XY[nx] - XY[0]
+        orient = 1.0 if e1[0] * e2[1] - e1[1] * e2[0] > 0 else -1.0
+        return ctr, M[:2], M[2], XY, nx, ny, valid, orient
+
+    def _dtm_cell_id(self, xy: FloatArray) -> np.ndarray:
+        """DTM.cell_id (N,2) -> (N,) int64: for a project grid, points at least 1 um inside the cell of an
+        affine guess (straight cell edges: four cross products) take it directly, the rest ask the DTM."""
+        q = self._dtm_quads
+        if q is None:
+            return np.asarray(self.dtm.cell_id(xy), dtype=np.int64)
+        ctr, M, m0, XY, nx, ny, valid, orient = q
+        f = (xy - ctr) @ M + m0
+        c = np.clip(np.floor(f[:, 0]).astype(np.int64), 0, nx - 2)
+        r = np.clip(np.floor(f[:, 1]).astype(np.int64), 0, ny - 2)
+        k = r * nx + c
+        p00, p10 = np.take(XY, k, axis=0), np.take(XY, k + 1, axis=0)
+        p11, p01 = np.take(XY, k + nx + 1, axis=0), np.take(XY, k + nx, axis=0)
+        inner = np.ones(len(xy), dtype=bool)
+        for a, b in ((p00, p10), (p10, p11), (p11, p01), (p01, p00)):
+            e = b - a
+            w = xy - a
+            cr = (e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]) * orient
+            inner &= cr >= 1e-6 * np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
+        cid = r * (nx - 1) + c
+        out = np.where(valid[cid], cid, -1)
+        other = np.flatnonzero(~inner)
+        if other.size:
+            out[other] = np.asarray(self.dtm.cell_id(np.take(xy, other, axis=0)), dtype=np.int64)
+        return out
 
     def assign(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray) -> Assignment:
         """points_b (N,3) body frame m; pose: predicted body -> world; pose_cov (6,6) [t, theta] (m, rad)."""
@@ -382,7 +724,10 @@ class PlaneAssigner:
 
         # ---- building model ------------------------------------------------------------------------------
         if self._has_facades and M:
-            fi, _, _ = self.model.closest_facade(Pw, kinds=self._kinds)
+            if self._grid is not None:
+                fi = self._grid.nearest(Pw)[0]
+            else:
+                fi = self.model.closest_facade(Pw, kinds=self._kinds)[0]
             cand = np.flatnonzero(fi >= 0)
             f = np.take(fi, cand)
             n = np.take(self._poly.normals, f, axis=0)
@@ -393,7 +738,10 @@ class PlaneAssigner:
             g = np.flatnonzero(np.abs(s) <= gate)
             cand, f, s, srot, pw = cand[g], f[g], s[g], srot[g], np.take(pw, g, axis=0)
             n_gate = int(cand.size)
-            ins = np.flatnonzero(self._poly.inside(pw, f, cfg.polygon_buffer_m))
+            if self._grid is not None:
+                ins = np.flatnonzero(self._poly.inside_fast(pw, f, cfg.polygon_buffer_m))
+            else:
+                ins = np.flatnonzero(self._poly.inside(pw, f, cfg.polygon_buffer_m))
             cand, f, s, srot = cand[ins], f[ins], s[ins], srot[ins]
             n_poly = int(cand.size)
             label[cand] = f
@@ -407,7 +755,7 @@ class PlaneAssigner:
         if self.dtm is not None:
             rest = np.flatnonzero(label < 0)
             if rest.size:
-                cid = np.asarray(self.dtm.cell_id(np.take(Pw[:, :2], rest, axis=0)), dtype=np.int64)
+                cid = self._dtm_cell_id(np.take(Pw[:, :2], rest, axis=0))
                 ok = np.flatnonzero(cid >= 0)
                 rest, cid = rest[ok], cid[ok]
             if rest.size:

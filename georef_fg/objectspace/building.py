@@ -449,7 +449,12 @@ class BuildingModel:
                 self._scenes[key] = (scene, T, TF, off)
         return self._scenes[key]
 
-    def closest_facade(self, points_w: ArrayLike, kinds: Iterable[str] | None = None
+    def prepare_closest(self, kinds: Iterable[str] | None = None) -> None:
+        """Build (and cache) the closest-facade scene for these kinds now: imports open3d (seconds on the first
+        call) and builds the BVH, so that a later timed `closest_facade` call does not pay for it."""
+        self._scene(None if kinds is None else tuple(kinds))
+
+    def closest_facade(self, points_w: ArrayLike, kinds: Iterable[str] | None = None, refine: bool = True
                        ) -> tuple[np.ndarray, FloatArray, FloatArray]:
         """Closest facade of each point (world frame).
 
@@ -457,6 +462,8 @@ class BuildingModel:
         Returns facade_idx (N,) int64 indices into `self.facades` (-1 if no facade / non-finite point),
         closest (N,3) closest points on the facade polygons (float64, refined on the found triangle),
         dist (N,) Euclidean distances in metres (inf where facade_idx is -1).
+        refine=False skips the float64 refinement: closest and dist are then open3d's float32 results
+        (sub-mm about the mesh centre); facade_idx is the same either way.
         """
         P = np.asarray(points_w, dtype=float).reshape(-1, 3)
         n = len(P)
@@ -472,6 +479,12 @@ class BuildingModel:
         Q = P[ok]
         ans = scene.compute_closest_points(o3d.core.Tensor((Q - off).astype(np.float32)))
         prim = ans["primitive_ids"].numpy().astype(np.int64)
+        if not refine:
+            cp = ans["points"].numpy().astype(float) + off
+            idx[ok] = TF[prim]
+            closest[ok] = cp
+            dist[ok] = np.linalg.norm(Q - cp, axis=1)
+            return idx, closest, dist
         V = self.mesh()[0]
         tri = T[prim]
         cp = closest_point_on_triangles(Q, V[tri[:, 0]], V[tri[:, 1]], V[tri[:, 2]])

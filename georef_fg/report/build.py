@@ -97,7 +97,8 @@ def make_clouds(data: ResultsData, name: str, fmt: str = "laz", force: bool = Fa
         pa = np.asarray(to_local(read_cloud(p_all).xyz), float)
         pas = np.asarray(to_local(read_cloud(p_ass).xyz), float) if p_ass.is_file() else None
         paths = {"all": p_all, **({"assigned": p_ass} if p_ass.is_file() else {})}
-        return CloudSet(name, pa, pas, paths)
+        planes, flags = _read_assignment_csv(root / f"{name}_assignment.csv", data.trajectories[name].times_s)
+        return CloudSet(name, pa, pas, paths, planes, flags)
     ds = data.dataset()
     if ds is None:
         return None
@@ -132,7 +133,36 @@ def make_clouds(data: ResultsData, name: str, fmt: str = "laz", force: bool = Fa
         full_planes[ia] = n_planes
         full_flags = np.zeros(tr.epochs, dtype=bool)
         full_flags[ia] = flags
+        paths["assignment"] = _write_assignment_csv(root / f"{name}_assignment.csv", tr.times_s[ia],
+                                                    [len(a) for a in assigned], n_planes, flags)
     return CloudSet(name, all_w, ass_w, paths, full_planes, full_flags)
+
+
+def _write_assignment_csv(path: Path, times, n_points, n_planes, flags) -> Path:
+    """clouds/<name>_assignment.csv: the re-assignment at the estimated poses, per epoch (kept so that a
+    rebuilt report shows the same constraint flag without re-running the assignment)."""
+    from georef_fg.io.results import atomic_write_text
+
+    lines = ["time,n_points,n_planes,constraint_active"] + [
+        f"{t:.6f},{int(a)},{int(b)},{int(bool(c))}" for t, a, b, c in zip(times, n_points, n_planes, flags)]
+    return atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _read_assignment_csv(path: Path, times) -> tuple[np.ndarray | None, np.ndarray | None]:
+    if not path.is_file():
+        return None, None
+    try:
+        a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError:
+        log.warning("ignoring unreadable %s", path)
+        return None, None
+    planes = np.full(len(times), np.nan)
+    flags = np.zeros(len(times), dtype=bool)
+    if len(a):
+        ia, ib = _match(np.asarray(times, float), a[:, 0], 1e-4)
+        planes[ia] = a[ib, 2]
+        flags[ia] = a[ib, 3] > 0.5
+    return planes, flags
 
 
 # ----------------------------------------------------------------------------------------------- figures

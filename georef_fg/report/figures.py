@@ -70,7 +70,7 @@ def _secondary(ax, times: FloatArray, values: FloatArray, label: str, binary: bo
     return ax2
 
 
-def _plain_log_axis(ax) -> None:
+def plain_log_axis(ax) -> None:
     """Log y axis with plain tick labels (0.5, 2, 300 instead of 5x10^-1 ...); minor labels (2, 5) only when
     the axis spans less than three decades."""
     ax.set_yscale("log")
@@ -320,7 +320,7 @@ def plot_pose_change(path: str | Path, times_s: FloatArray, positions: FloatArra
     axs[2].set_ylabel("σ position [mm]")
     axs[3].set_ylabel("σ orientation [°]")
     for ax in axs[2:]:
-        _plain_log_axis(ax)
+        plain_log_axis(ax)
         if n_planes is not None:
             _secondary(ax, t, n_planes, "assigned planes")
     for ax, lab in zip(axs, "abcd"):
@@ -391,7 +391,7 @@ def plot_cumulative_rmse(path: str | Path, series: Mapping[str, tuple[FloatArray
             vals = vals[np.isfinite(vals) & (vals > 0)]
             if vals.size:
                 ax.set_ylim(np.percentile(vals, 0.5) / 1.5, vals.max() * 1.5)
-            _plain_log_axis(ax)
+            plain_log_axis(ax)
         else:
             ax.set_ylim(bottom=0)
         ax.grid(True, linewidth=0.3, alpha=0.5)
@@ -472,7 +472,7 @@ def plot_nees(path: str | Path, series: Mapping[str, tuple[FloatArray, FloatArra
         ax.axhline(hi, color="black", linewidth=0.6, linestyle="--")
         ax.axhline(dof, color="black", linewidth=0.5, linestyle=":")
         ax.set_ylim(ylo, yhi)
-        _plain_log_axis(ax)
+        plain_log_axis(ax)
         ax.set_title(f"{name}: {100 * share:.1f} % of epochs inside the {100 * probability:.0f} % bounds "
                      f"(consistent: ≈ {100 * probability:.0f} %)",
                      loc="left", fontsize=9)

@@ -119,6 +119,19 @@ def key_value_table(d: Mapping[str, Any], table_id: str, prefix: str) -> str:
     return f'<table id="{table_id}"><tbody>{rows}</tbody></table>'
 
 
+def assigned_table(summary: Mapping[str, Any], name: str) -> str:
+    """The assignment rows of Table 5.1 (median assigned points per epoch, distinct facades, DTM cells),
+    taken from the estimator whose poses the point clouds use."""
+    e = (summary.get("estimators") or {}).get(name) or {}
+    keys = [k for k in ("median_assigned_points", "mean_assigned_points", "median_assigned_planes",
+                        "distinct_facades", "distinct_dtm_cells") if k in e]
+    if not keys:
+        return ""
+    rows = "".join(f"<tr><th scope=\"row\">{html.escape(k)} ({html.escape(name)})</th>"
+                   f"{_cell(e[k], f'estimators.{name}.{k}')}</tr>" for k in keys)
+    return f'<table id="assigned-table"><tbody>{rows}</tbody></table>'
+
+
 def metrics_table(summary: Mapping[str, Any]) -> str:
     """Every further metric of every estimator (one row per estimator and key)."""
     est = summary.get("estimators") or {}
@@ -176,8 +189,8 @@ def render_html(data: ResultsData, figures: list[FigureInfo], clouds: dict[str, 
     cloud_list = "".join(f"<li>{html.escape(str(p.relative_to(data.root)))} ({p.stat().st_size / 1e6:.1f} MB)</li>"
                          for p in clouds.values() if p.is_file())
     files = "".join(f"<li>{html.escape(p.name)}</li>" for p in sorted(data.root.glob("trajectory_*")))
-    extra = {k: v for k, v in s.items() if k not in ("dataset", "config", "estimators", "version", "versions",
-                                                      "git_revision", "git") and not isinstance(v, (dict, list))}
+    run_info = {k: v for k, v in s.items() if k not in ("dataset", "config", "estimators", "version", "versions",
+                                                         "git_revision", "git")}
     parts = [
         f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{title}</title>",
         f"<style>{_CSS}</style></head><body><h1>{title}</h1>",
@@ -186,11 +199,11 @@ def render_html(data: ResultsData, figures: list[FigureInfo], clouds: dict[str, 
         "CCR) positions, estimate minus reference, in the project CRS axes.</p>",
         notes,
         "<h2 id=\"summary\">Summary per estimator</h2>", summary_table(s),
-        ("<p>Further run values: " + ", ".join(f"{html.escape(k)} = {html.escape(format_value(v))}"
-                                                for k, v in extra.items()) + "</p>") if extra else "",
+        ("<h2 id=\"run\">Run</h2>" + key_value_table(run_info, "run-table", "")) if run_info else "",
         "<h2 id=\"figures\">Figures</h2>", "".join(_figure_html(f) for f in figures),
         "<h2 id=\"dataset\">Dataset (cf. thesis Table 5.1)</h2>",
         key_value_table(s.get("dataset") or {}, "dataset-table", "dataset."),
+        assigned_table(s, primary_estimator(data)),
         "<h2 id=\"metrics\">All metrics</h2>", metrics_table(s),
         "<h2 id=\"files\">Files</h2><ul>", files, cloud_list, "</ul>",
         "<h2 id=\"seed\">Seed</h2>", f'<table id="seed-table"><tbody>{seed_rows}</tbody></table>',

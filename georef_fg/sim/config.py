@@ -70,7 +70,7 @@ class UrbanCanyonWorld(_Frozen):
     slope_percent: float = 1.0             # terrain rises along the street
     cross_slope_percent: float = 0.5
     # buildings along the street (lengths along the street, m); row starts at s = -8 m
-    west_building_lengths_m: tuple[float, ...] = (45.0, 12.0, 14.0)
+    west_building_lengths_m: tuple[float, ...] = (38.0, 19.0, 14.0)
     east_building_lengths_m: tuple[float, ...] = (10.0, 9.0, 12.0, 8.0, 11.0, 9.0, 12.0)
     east_setbacks_m: tuple[float, ...] = (0.0, 1.2, 0.0, -0.8, 0.5, 0.0, 1.5)   # house edges (transverse walls)
     east_jutties: int = Field(3, ge=0)     # protruding bays (risalits) on the east facades

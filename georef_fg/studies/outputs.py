@@ -14,10 +14,11 @@ from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import NullFormatter
 
 from georef_fg.io.results import atomic_write_text, to_jsonable
 from georef_fg.report.data import ESTIMATOR_ORDER, order_names
-from georef_fg.report.figures import style
+from georef_fg.report.figures import plain_log_axis, style
 
 METRICS = ("rmse_east", "rmse_north", "rmse_up", "rmse_horizontal", "rmse_3d", "nees_share_95", "runtime_s")
 
@@ -101,18 +102,19 @@ def plot_boxes(path: Path, rows: list[dict[str, Any]], variants: list[str]) -> P
                     pos.append(ei - 0.4 + width * (vi + 0.5))
             if data:
                 bp = ax.boxplot(data, positions=pos, widths=width * 0.85, patch_artist=True, manage_ticks=False,
-                                flierprops=dict(markersize=2, alpha=0.5))
+                                flierprops=dict(markersize=2, alpha=0.5),
+                                medianprops=dict(color="black", linewidth=1.2))
                 for b in bp["boxes"]:
                     b.set_facecolor(palette[vi % len(palette)])
                     b.set_alpha(0.6)
                 ax.plot([], [], color=palette[vi % len(palette)], linewidth=6, alpha=0.6, label=v)
         ax.set_ylabel(f"RMSE {('east', 'north', 'up')[a]} [cm]")
-        ax.set_yscale("log")
+        plain_log_axis(ax)
         ax.grid(True, axis="y", linewidth=0.3, alpha=0.5)
     axs[-1].set_xticks(range(len(ests)), ests)
     h, lab = axs[0].get_legend_handles_labels()
     fig.legend(h, lab, loc="outside lower center", ncol=min(4, len(variants)), fontsize=8, frameon=False)
-    fig.suptitle("RMSE over the realisations per estimator and variant")
+    fig.suptitle("RMSE over the realisations per estimator and variant (box: quartiles, line: median)")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     return path
@@ -137,9 +139,14 @@ def plot_sweep(path: Path, rows: list[dict[str, Any]], key: str) -> Path:
         if xv and all(isinstance(x, (int, float)) for x in xv):
             st = style(e, i)
             ax.errorbar(xv, mean, yerr=std, marker="o", markersize=4, capsize=3, linewidth=1.2, label=e, **st)
+    xs_all = [r[col] for r in rows if isinstance(r.get(col), (int, float)) and not isinstance(r.get(col), bool)]
+    if xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) >= 4:   # geometric sweeps: log x
+        ax.set_xscale("log")
+        ax.set_xticks(sorted(set(xs_all)), [f"{x:g}" for x in sorted(set(xs_all))])
+        ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel(key)
     ax.set_ylabel("RMSE 3D [cm] (mean ± std)")
-    ax.set_yscale("log")
+    plain_log_axis(ax)
     ax.grid(True, linewidth=0.3, alpha=0.5)
     ax.legend(fontsize=8)
     ax.set_title(f"RMSE against {key.rsplit('.', 1)[-1]}")
@@ -166,11 +173,11 @@ def write_outputs(out: Path, study, tasks: list[dict[str, Any]], rows: list[dict
         for key in {k for v in study.variants for k in v.swept}:
             figs.append((f"RMSE against {key}", plot_sweep(out / "figures" / f"sweep_{key.replace('.', '_')}.png",
                                                            rows, key)))
-    atomic_write_text(out / "study.html", _html(study, aggs, figs, failed))
+    atomic_write_text(out / "study.html", _html(study, aggs, figs, failed, rows))
     return aggs
 
 
-def _html(study, aggs, figs, failed) -> str:
+def _html(study, aggs, figs, failed, study_rows) -> str:
     def num(x):
         return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.4g}"
 
@@ -182,7 +189,12 @@ def _html(study, aggs, figs, failed) -> str:
     imgs = "".join(f'<figure><img alt="{html.escape(c)}" src="data:image/png;base64,'
                    f'{base64.b64encode(p.read_bytes()).decode()}"><figcaption>{html.escape(c)}</figcaption></figure>'
                    for c, p in figs)
-    fail = "".join(f"<li>{html.escape(f)}</li>" for f in failed)
+    errs: dict[tuple[str, str], int] = {}
+    for r in study_rows:
+        if r.get("error"):
+            errs[(r["estimator"], str(r["error"]))] = errs.get((r["estimator"], str(r["error"])), 0) + 1
+    fail = "".join(f"<li>{html.escape(f)}</li>" for f in failed) + "".join(
+        f"<li>{html.escape(e)} failed in {n} task(s): {html.escape(m)}</li>" for (e, m), n in errs.items())
     return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>study {html.escape(study.settings.name)}"
             "</title><style>body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto}"
             "table{border-collapse:collapse;font-size:.85em}td,th{border:1px solid #ccc;padding:.2em .5em}"
@@ -190,7 +202,7 @@ def _html(study, aggs, figs, failed) -> str:
             f"<h1>Study {html.escape(study.settings.name)}</h1><p>{html.escape(study.settings.description)}</p>"
             f"<p>Scenario <code>{html.escape(str(study.scenario_path))}</code>; {len(study.variants)} variants; "
             f"master seed {study.settings.master_seed}. RMSE in metres, NEES share as a fraction.</p>"
-            + (f"<h2>Failed tasks</h2><ul>{fail}</ul>" if fail else "")
+            + (f"<h2>Failures</h2><ul>{fail}</ul>" if fail else "")
             + f"<h2>Figures</h2>{imgs}<h2>Aggregates</h2><table><thead><tr><th>variant</th><th>estimator</th>"
             "<th>metric</th><th>n</th><th>mean</th><th>std</th><th>median</th><th>2.5 %</th><th>97.5 %</th></tr>"
             f"</thead><tbody>{rows}</tbody></table></body></html>")

@@ -8,6 +8,7 @@ per worker process (cached). `resume=True` skips every task whose task.json exis
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -48,6 +49,7 @@ def make_tasks(study: Study, out_dir: Path, realisations: int | None = None,
     tasks = []
     for vi, v in enumerate(study.variants):
         doc = scenario_doc_for(study, v)
+        resolved = validate_scenario_doc(doc, str(study.path)).model_dump(mode="json")   # defaults filled in
         for r, seed in enumerate(seeds):
             tasks.append({
                 "study": study.settings.name, "variant": v.name, "variant_index": vi, "realisation": r,
@@ -55,6 +57,9 @@ def make_tasks(study: Study, out_dir: Path, realisations: int | None = None,
                 "swept": v.swept, "overrides": v.overrides, "scenario_doc": doc,
                 "scenario_path": str(study.scenario_path), "out_dir": str(out_dir),
                 "sim_key": simulation_key(study, v, seed, ep),
+                "run_key": hashlib.sha256(json.dumps({"doc": resolved, "seed": seed, "epochs": ep,
+                                                      "est": list(study.settings.estimators)},
+                                                     sort_keys=True, default=str).encode()).hexdigest()[:16],
                 "task_dir": str(out_dir / "tasks" / v.name / f"r{r:03d}"),
             })
     return tasks
@@ -210,8 +215,13 @@ def run_study(study_path: str | Path, out_dir: str | Path, executor: Executor | 
     out.mkdir(parents=True, exist_ok=True)
     (out / "plan.json").write_text(json.dumps({"study": str(study.path), "tasks": [
         {k: v for k, v in t.items() if k != "scenario_doc"} for t in tasks]}, indent=1, default=str))
-    todo = [t for t in tasks if not (Path(t["task_dir"]) / TASK_FILE).is_file()]
-    log.info("%d tasks, %d to run", len(tasks), len(todo))
+    # tasks with the same effective scenario, seed and estimators (e.g. a one-at-a-time sweep passing through
+    # the base value) are run once; the others get a copy of its rows
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for t in tasks:
+        groups.setdefault(t["run_key"], []).append(t)
+    todo = [m[0] for m in groups.values() if not any(_finished(t) for t in m)]
+    log.info("%d tasks (%d distinct runs), %d to run", len(tasks), len(groups), len(todo))
     executed = 0
     if todo:
         with (_nullcontext(executor) if executor is not None else make_executor()) as ex:
@@ -228,9 +238,45 @@ def run_study(study_path: str | Path, out_dir: str | Path, executor: Executor | 
                     bar.update(1)
             finally:
                 bar.close()
+    for members in groups.values():
+        src = next((t for t in members if _finished(t)), None)
+        if src is not None:
+            for t in members:
+                if not _finished(t):
+                    complete_duplicate(t, src)
     rows, failed = collect_rows(out, tasks)
     aggregates = write_outputs(out, study, tasks, rows, failed)
     return StudyResult(out, rows, aggregates, executed, failed)
+
+
+def _finished(task: dict[str, Any]) -> bool:
+    return (Path(task["task_dir"]) / TASK_FILE).is_file()
+
+
+def complete_duplicate(task: dict[str, Any], source: dict[str, Any]) -> None:
+    """task.json of `task` from the finished `source` task with the same run_key (rows relabelled)."""
+    from georef_fg.io.results import atomic_write_text
+
+    d = json.loads((Path(source["task_dir"]) / TASK_FILE).read_text())
+    rows = []
+    for r in d["rows"]:
+        r = {k: v for k, v in r.items() if not k.startswith("swept.")}
+        r.update(variant=task["variant"], realisation=task["realisation"], seed=task["seed"],
+                 **{f"swept.{k}": v for k, v in task["swept"].items()})
+        rows.append(r)
+    out = {"task": {k: v for k, v in task.items() if k != "scenario_doc"}, "rows": rows, "error": d.get("error"),
+           "wall_s": 0.0, "pid": os.getpid(), "run_id": uuid.uuid4().hex, "same_run_as": source["task_dir"]}
+    atomic_write_text(Path(task["task_dir"]) / TASK_FILE, json.dumps(out, indent=1, allow_nan=False, default=str))
+
+
+def estimator_errors(rows: list[dict[str, Any]]) -> dict[tuple[str, str], int]:
+    """(estimator, error message) -> number of tasks in which that estimator failed so."""
+    out: dict[tuple[str, str], int] = {}
+    for r in rows:
+        if r.get("error"):
+            k = (r["estimator"], str(r["error"]))
+            out[k] = out.get(k, 0) + 1
+    return out
 
 
 @contextmanager
@@ -264,6 +310,8 @@ def run_study_from_cli(study: Path, out: Path, scheduler: str | None = None, das
         res = run_study(study, out, ex, realisations=realisations, epochs=epochs, resume=resume,
                         progress=progress)
     print(format_aggregates(res.aggregates))
+    for (est, err), n in estimator_errors(res.rows).items():
+        print(f"warning: {est} failed in {n} task(s): {err}")
     print(f"study written to {res.out_dir} (study.json, study.csv, aggregates.csv, study.html); "
           f"{res.executed} tasks run now")
     if res.failed:

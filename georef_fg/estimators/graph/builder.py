@@ -21,7 +21,9 @@ from georef_fg.conventions import FloatArray, Plane, Pose, from_gtsam_pose, to_g
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult
 from georef_fg.estimators.graph import factors as fac
 from georef_fg.estimators.graph.keys import PlaneKeys, V, X, key_name
-from georef_fg.estimators.graph.tangent import joint_tangent_cov_to_euler, tangent_cov_to_euler
+from georef_fg.estimators.graph.tangent import (euler_from_matrix, joint_tangent_cov_to_euler,
+                                                 tangent_cov_to_euler)
+from georef_fg.estimators.state import StateLayout, effective_dt, process_noise
 
 log = logging.getLogger(__name__)
 
@@ -68,11 +70,13 @@ class EpochRecord:
 class GraphBuilder:
     """Factories for the factors of one run; holds the constraint-plane key map (facade id -> P(c))."""
 
-    def __init__(self, ctx: EstimationContext) -> None:
+    def __init__(self, ctx: EstimationContext, planes: PlaneKeys | None = None) -> None:
         cfg = ctx.config
         self.ctx = ctx
         self.dt = float(ctx.dt_s)
-        self.Q = fac.process_noise_covariance(cfg.process, self.dt)
+        self._process = cfg.process
+        self._Q: dict[float, FloatArray] = {}
+        self.Q = self.process_noise(self.dt)
         self.P0 = fac.initial_covariance(cfg.initial)
         self.kernel = cfg.graph.robust_kernel
         self.k = cfg.graph.robust_k
@@ -86,14 +90,15 @@ class GraphBuilder:
             if ref is None or ctx.model is None:
                 raise ValueError(f"constraint relation {self.relation!r} needs constraints.reference_facade and the model")
             self.reference_normal = np.asarray(ctx.model.facade(ref).plane.n, dtype=float)
-        self.planes = PlaneKeys()
+        self.planes = PlaneKeys() if planes is None else planes    # shared when a graph is rebuilt
+        self._planes_in_graph: set[str] = set()
         self.sigma_model = cfg.measurement.sigma_ls_model_m
 
     # -- initial state ------------------------------------------------------------------------------------------
     def initial_values(self) -> tuple[gtsam.Pose3, FloatArray]:
         ini = self.ctx.initial
         v = np.concatenate([np.asarray(ini.velocity_mps, float), np.asarray(ini.angular_velocity_radps, float)])
-        return to_gtsam_pose(ini.pose.t, ini.pose.theta), v
+        return fac.pose_from_euler(ini.pose.t, ini.pose.theta), v
 
     def prior_factors(self) -> gtsam.NonlinearFactorGraph:
         """Priors on X(0) (Euler-form, Sigma_xx,0 pose block) and V(0)."""
@@ -105,19 +110,32 @@ class GraphBuilder:
         return g
 
     # -- motion -------------------------------------------------------------------------------------------------
-    def motion_factor(self, k: int) -> gtsam.CustomFactor:
-        return fac.constant_velocity_factor(X(k - 1), V(k - 1), X(k), V(k), self.dt, self.Q)
+    def process_noise(self, dt: float) -> FloatArray:
+        """Sigma_ww (12,12) of one prediction over dt: the IEKF's (georef_fg.estimators.state.process_noise)."""
+        Q = self._Q.get(dt)
+        if Q is None:
+            Q = self._Q[dt] = process_noise(StateLayout(), self._process, dt, self.dt)
+        return Q
 
-    def predict(self, pose: gtsam.Pose3, vel: FloatArray, cov12_tangent: FloatArray | None
-                ) -> tuple[gtsam.Pose3, FloatArray, FloatArray]:
+    def step_dt(self, t_prev: float, t_now: float) -> float:
+        """Prediction interval: nominal dt unless the epoch stream has a gap (as the IEKF)."""
+        return effective_dt(t_prev, t_now, self.dt)
+
+    def motion_factor(self, k: int, dt: float | None = None) -> gtsam.CustomFactor:
+        dt = self.dt if dt is None else dt
+        return fac.constant_velocity_factor(X(k - 1), V(k - 1), X(k), V(k), dt, self.process_noise(dt))
+
+    def predict(self, pose: gtsam.Pose3, vel: FloatArray, cov12_tangent: FloatArray | None,
+                dt: float | None = None) -> tuple[gtsam.Pose3, FloatArray, FloatArray]:
         """x^- = F x, P^- = F P F^T + Q with P the joint (X, V) marginal mapped to [t, theta, v_t, v_theta];
         returns (pose^-, velocity^-, P^- (12,12) Euler)."""
-        pose_p, vel_p = fac.predict_state(pose, vel, self.dt)
+        dt = self.dt if dt is None else dt
+        pose_p, vel_p = fac.predict_state(pose, vel, dt)
         if cov12_tangent is None:
             return pose_p, vel_p, self.P0.copy()
         P = joint_tangent_cov_to_euler(cov12_tangent, pose.rotation().matrix())
-        F = fac.transition_matrix(self.dt)
-        Pp = F @ P @ F.T + self.Q
+        F = fac.transition_matrix(dt)
+        Pp = F @ P @ F.T + self.process_noise(dt)
         return pose_p, vel_p, 0.5 * (Pp + Pp.T)
 
     # -- measurements -------------------------------------------------------------------------------------------
@@ -160,7 +178,8 @@ class GraphBuilder:
         return g, new
 
     def _constraint(self, g, new, xk, pid, asg, rows, pose_guess) -> None:
-        first = pid not in self.planes
+        first = pid not in self._planes_in_graph
+        self._planes_in_graph.add(pid)
         kp = self.planes.key(pid)
         pb = asg.points_b[rows]
         g.add(fac.coplanarity_factor(xk, kp, pb, asg.sigma_m[rows], self.kernel, self.k))
@@ -174,9 +193,13 @@ class GraphBuilder:
 
 # -- outputs ------------------------------------------------------------------------------------------------------
 
+def _t_theta(pose: gtsam.Pose3) -> tuple[FloatArray, FloatArray]:
+    return np.asarray(pose.translation(), dtype=float), np.array(euler_from_matrix(pose.rotation().matrix()))
+
+
 def pose_and_cov(pose: gtsam.Pose3, cov_tangent: FloatArray | None) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Pose3 + tangent marginal -> (t (3,), theta (3,), 6x6 covariance [t, theta]); NaN covariance if None."""
-    t, th = from_gtsam_pose(pose)
+    t, th = _t_theta(pose)
     if cov_tangent is None:
         return t, th, np.full((6, 6), np.nan)
     return t, th, tangent_cov_to_euler(np.asarray(cov_tangent), pose.rotation().matrix())
@@ -251,8 +274,8 @@ def isam2_params(graph_cfg) -> gtsam.ISAM2Params:
 
 def state_change(a: gtsam.Pose3, b: gtsam.Pose3) -> float:
     """max |change| of [t (m), theta (rad)] between two poses."""
-    ta, tha = from_gtsam_pose(a)
-    tb, thb = from_gtsam_pose(b)
+    ta, tha = _t_theta(a)
+    tb, thb = _t_theta(b)
     dth = (thb - tha + np.pi) % (2 * np.pi) - np.pi
     return float(max(np.max(np.abs(tb - ta)), np.max(np.abs(dth))))
 
@@ -262,7 +285,7 @@ def record_of(epoch: Epoch, asg: Assignment) -> EpochRecord:
 
 
 def pose_of(p: gtsam.Pose3) -> Pose:
-    t, th = from_gtsam_pose(p)
+    t, th = _t_theta(p)
     return Pose(t, th)
 
 

@@ -44,11 +44,20 @@ def _wrap(a: FloatArray) -> FloatArray:
 # ---------------------------------------------------------------------------------------------------------------
 # noise models
 
+_ISOTROPIC: dict[tuple[int, float], gtsam.noiseModel.Base] = {}
+
+
 def diagonal_noise(sigmas: FloatArray) -> gtsam.noiseModel.Base:
-    """Diagonal noise model; isotropic when all sigmas are equal (cheaper)."""
+    """Diagonal noise model; isotropic (cached, immutable) when all sigmas are equal."""
     s = np.asarray(sigmas, dtype=float)
-    if s.size and np.all(s == s[0]):
-        return gtsam.noiseModel.Isotropic.Sigma(int(s.size), float(s[0]))
+    if s.size and s.min() == s.max():
+        key = (int(s.size), float(s[0]))
+        m = _ISOTROPIC.get(key)
+        if m is None:
+            if len(_ISOTROPIC) > 4096:
+                _ISOTROPIC.clear()
+            m = _ISOTROPIC[key] = gtsam.noiseModel.Isotropic.Sigma(*key)
+        return m
     return gtsam.noiseModel.Diagonal.Sigmas(s)
 
 
@@ -82,25 +91,10 @@ def irls_weights(u: FloatArray, kernel: str, k: float) -> FloatArray:
 
 
 def process_noise_covariance(process: ProcessNoise, dt_s: float) -> FloatArray:
-    """Sigma_ww (12,12) per epoch in [t, theta, v_t, v_theta] (m, rad, m/s, rad/s).
+    """Sigma_ww (12,12) per epoch in [t, theta, v_t, v_theta]: the IEKF's (georef_fg.estimators.state)."""
+    from georef_fg.estimators.state import StateLayout, process_noise
 
-    "diagonal" (thesis): the Table 5.2 sigmas per epoch on the diagonal. "white_acceleration": a continuous white
-    acceleration whose per-epoch velocity sigma is the table's velocity sigma (q = sigma_v^2 / dt), i.e. blocks
-    q [[dt^3/3, dt^2/2], [dt^2/2, dt]] per axis, plus the table's position/orientation sigmas on the diagonal.
-    """
-    s_t, s_th = process.position_m, deg(process.orientation_deg)
-    s_v, s_w = process.velocity_mps, deg(process.angular_velocity_degps)
-    Q = np.diag(np.array([s_t] * 3 + [s_th] * 3 + [s_v] * 3 + [s_w] * 3) ** 2)
-    if process.form == "white_acceleration":
-        dt = float(dt_s)
-        for i, s in ((0, s_v), (3, s_w)):
-            q = s * s / dt
-            for a in range(3):
-                p, v = i + a, 6 + i + a
-                Q[p, p] += q * dt ** 3 / 3.0
-                Q[p, v] += q * dt ** 2 / 2.0
-                Q[v, p] += q * dt ** 2 / 2.0
-    return Q
+    return process_noise(StateLayout(), process, dt_s, dt_s)
 
 
 def initial_covariance(initial: InitialSigmas) -> FloatArray:
@@ -199,28 +193,26 @@ def _euler_pose_prior_error(t_obs: FloatArray, theta_obs: FloatArray, key: int, 
     return e
 
 
-def _constant_velocity_error(dt: float, kx0: int, kv0: int, kx1: int, kv1: int, this, values: gtsam.Values,
-                             H) -> FloatArray:
+def _constant_velocity_error(dt: float, kx0: int, kv0: int, kx1: int, kv1: int, Hv0: FloatArray, Hv1: FloatArray,
+                             this, values: gtsam.Values, H) -> FloatArray:
     T0, T1 = values.atPose3(kx0), values.atPose3(kx1)
     v0, v1 = values.atVector(kv0), values.atVector(kv1)
     R0, R1 = T0.rotation().matrix(), T1.rotation().matrix()
     th0, th1 = euler_from_matrix(R0), euler_from_matrix(R1)
     e = np.empty(12)
     e[0:3] = T1.translation() - T0.translation() - dt * v0[0:3]
-    e[3:6] = _wrap(np.asarray(th1) - np.asarray(th0) - dt * v0[3:6])
+    e[3] = th1[0] - th0[0] - dt * v0[3]
+    e[4] = th1[1] - th0[1] - dt * v0[4]
+    e[5] = th1[2] - th0[2] - dt * v0[5]
+    e[3:6] = _wrap(e[3:6])
     e[6:12] = v1 - v0
     if H is not None:
         Hx0 = np.zeros((12, 6))
         Hx0[0:3, 3:6] = -R0
         Hx0[3:6, 0:3] = -(inverse_rate_matrix(th0) @ R0)
-        Hv0 = np.zeros((12, 6))
-        Hv0[0:6, 0:6] = -dt * np.eye(6)
-        Hv0[6:12, 0:6] = -np.eye(6)
         Hx1 = np.zeros((12, 6))
         Hx1[0:3, 3:6] = R1
         Hx1[3:6, 0:3] = inverse_rate_matrix(th1) @ R1
-        Hv1 = np.zeros((12, 6))
-        Hv1[6:12, 0:6] = np.eye(6)
         H[0], H[1], H[2], H[3] = Hx0, Hv0, Hx1, Hv1
     return e
 
@@ -318,8 +310,13 @@ def constant_velocity_factor(kx0: int, kv0: int, kx1: int, kv1: int, dt_s: float
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diagonal(C)))
     else:
         noise = gtsam.noiseModel.Gaussian.Covariance(C)
+    Hv0 = np.zeros((12, 6))
+    Hv0[0:6, 0:6] = -float(dt_s) * np.eye(6)
+    Hv0[6:12, 0:6] = -np.eye(6)
+    Hv1 = np.zeros((12, 6))
+    Hv1[6:12, 0:6] = np.eye(6)
     return gtsam.CustomFactor(noise, [kx0, kv0, kx1, kv1],
-                              partial(_constant_velocity_error, float(dt_s), kx0, kv0, kx1, kv1))
+                              partial(_constant_velocity_error, float(dt_s), kx0, kv0, kx1, kv1, Hv0, Hv1))
 
 
 def velocity_prior_factor(key: int, velocity: FloatArray, sigmas: FloatArray):
@@ -331,13 +328,16 @@ def velocity_prior_factor(key: int, velocity: FloatArray, sigmas: FloatArray):
 # ---------------------------------------------------------------------------------------------------------------
 # constant-velocity prediction (values and covariance), the same F as the factor
 
+def pose_from_euler(t: FloatArray, theta) -> gtsam.Pose3:
+    """Pose3 from (t, theta): Rot3.Ypr(kappa, phi, omega) = Rz Ry Rx, exactly orthonormal (no SVD needed)."""
+    return gtsam.Pose3(gtsam.Rot3.Ypr(float(theta[2]), float(theta[1]), float(theta[0])), np.asarray(t, dtype=float))
+
+
 def predict_state(pose: gtsam.Pose3, velocity: FloatArray, dt_s: float) -> tuple[gtsam.Pose3, FloatArray]:
     """x_k^- = F x_{k-1}: t + dt v_t, theta + dt v_theta (Euler), velocity unchanged."""
-    from georef_fg.conventions import to_gtsam_pose
-
     v = np.asarray(velocity, dtype=float)
     th = np.asarray(euler_from_matrix(pose.rotation().matrix()))
-    return to_gtsam_pose(pose.translation() + dt_s * v[0:3], th + dt_s * v[3:6]), v.copy()
+    return pose_from_euler(pose.translation() + dt_s * v[0:3], th + dt_s * v[3:6]), v.copy()
 
 
 def transition_matrix(dt_s: float) -> FloatArray:

@@ -1,0 +1,37 @@
+"""The fixed-lag smoother (registry name ``fixed-lag``): gtsam.IncrementalFixedLagSmoother, lag graph.fixed_lag_s.
+
+The same epoch loop as the iSAM2 filter (georef_fg.estimators.graph.incremental), with variables older than the
+lag marginalised. Output per epoch: its pose and marginal just before it leaves the lag window (it has then
+seen the data up to lag seconds later), or the final window's estimate for the last epochs. Cost and memory per
+epoch are constant (the window holds lag/dt epochs).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from georef_fg.estimators.base import Epoch, EstimationContext, EstimationResult, ProgressCallback
+from georef_fg.estimators.graph.builder import make_result
+from georef_fg.estimators.graph.incremental import run_incremental
+
+
+class FixedLagSmoother:
+    name = "fixed-lag"
+
+    def run(self, epochs: Sequence[Epoch], ctx: EstimationContext,
+            progress: ProgressCallback | None = None) -> EstimationResult:
+        lag = float(ctx.config.graph.fixed_lag_s)
+        r = run_incremental(epochs, ctx, lag, self.name, progress, record_leaving=True)
+        K = len(r.records)
+        if r.error is not None:                       # epochs still in the window: their filtered estimate
+            for k in range(K):
+                r.leaving.setdefault(k, r.filtered[k])
+        out = [r.leaving[k] for k in range(K)]
+        t, th, C = zip(*out) if K else ((), (), ())
+        diagnostics: dict = {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int), "lag_s": lag}
+        if r.error is not None:
+            diagnostics["error"] = str(r.error)
+        complete = r.error is None and K == len(epochs)
+        return make_result(self.name, r.records, list(t), list(th), list(C), r.iterations, r.runtime_s, complete,
+                           diagnostics)
