@@ -144,6 +144,12 @@ def simulate_cached(scenario_path: Path, cache_root: Path, epochs: int | None = 
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+    # the same scenario, seed and epochs simulated by an older simulator or scenario version: stale
+    prefix = target.name[: -len(key)]
+    for old in cache_root.glob(f"{prefix}*"):
+        if old != target and old.is_dir() and len(old.name) == len(target.name):
+            log.info("removing stale simulated dataset %s", old)
+            shutil.rmtree(old, ignore_errors=True)
     return target
 
 

@@ -174,3 +174,31 @@ def test_broken_toml(tmp_path):
     (tmp_path / "dataset.toml").write_text("this is = = not toml")
     with pytest.raises(GeorefError):
         load_dataset(tmp_path)
+
+
+def test_epoch_file_and_matrix_calibration_variants(canyon, tmp_path):
+    """A real campaign may list epoch times in a file and give R_bs as a matrix: same dataset."""
+    c = _copy(canyon[0], tmp_path)
+    ref = load_dataset(canyon[0])
+    times = ref.epoch_times_s
+    (c / "epochs.csv").write_text("time\n" + "\n".join(f"{t:.6f}" for t in times) + "\n")
+    p = c / "dataset.toml"
+    text = p.read_text()
+    a = text.index("[epochs]")
+    b = text.index("[model]")
+    text = text[:a] + '[epochs]\nfile = "epochs.csv"\n\n' + text[b:]
+    R = ref.scanners[0].R_bs
+    rows = ", ".join("[" + ", ".join(repr(float(v)) for v in r) + "]" for r in R)
+    text = text.replace("boresight_deg = [0.0, 45.0, 30.0]", f"R_bs = [{rows}]", 1)
+    p.write_text(text)
+    ds = load_dataset(c)
+    assert ds.rate_hz is None
+    np.testing.assert_allclose(ds.epoch_times_s, times, atol=1e-6)
+    np.testing.assert_allclose(ds.scanners[0].R_bs, R, atol=1e-15)
+    n_ref = [len(e.points_s) for e in ref.iter_epochs()]
+    assert [len(e.points_s) for e in ds.iter_epochs()] == n_ref
+    # non-monotonic epoch file
+    (c / "epochs.csv").write_text("time\n0.0\n0.02\n0.01\n")
+    with pytest.raises(DataError) as ei:
+        load_dataset(c)
+    assert ei.value.source == str(c / "epochs.csv")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import json
+from collections import Counter, defaultdict
 import os
 import re
 import signal
@@ -74,15 +75,75 @@ def _chain(exc: BaseException):
 
 def read_or_reject(fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
     """fn(*args) must return or raise a GeorefError with a source and a message; returns the result/None."""
+    name = getattr(fn, "__name__", "reader")
     try:
         with hard_deadline(DEADLINE_S):
-            return fn(*args, **kw)
+            res = fn(*args, **kw)
+        STATS[name]["read"] += 1
+        return res
+    except ReaderHang:
+        raise
     except GeorefError as e:
         hang = [c for c in _chain(e) if isinstance(c, ReaderHang)]
         assert not hang, f"reader hung (then wrapped the timeout into {type(e).__name__})"
         assert e.source, f"{type(e).__name__} without source: {e}"
         assert e.message, f"{type(e).__name__} without message"
+        shape = re.sub(r"\d[\d.]*", "N", e.message)[:60]
+        STATS[name][f"{type(e).__name__}: {shape}"] += 1
         return None
+    except Exception as e:  # noqa: BLE001 - tolerated only when it is a registered known bug
+        bug = known_bug(e)
+        if bug is None or STRICT:
+            raise
+        STATS[name][f"KNOWN BUG {bug}"] += 1
+        return None
+
+
+#: Bugs found by this fuzzing in files the fuzzing developer may not edit (owner still working), each with a
+#: minimal reproducer in tests/test_fuzz_regressions.py (xfail strict: it starts failing once fixed, then
+#: delete both entries). Tolerated here so that the fuzzing keeps exploring past them;
+#: GEOREF_FG_FUZZ_STRICT=1 tolerates nothing.
+#: id -> (exception type name, file of the innermost georef_fg frame, function of that frame)
+#: or (for a wrong result) -> ("BadResult", tag of the BadResult, "")
+KNOWN_BUGS: dict[str, tuple[str, str, str]] = {
+    # H1 io/cityjson.py: one vertex coordinate of 1e308 (finite) is accepted; the default frame's origin
+    # goes to 5e304 and every facade lies 12 700 km below it; describe gives bounds inf, areas 1e7 m^2
+    "cityjson-far-vertex": ("BadResult", "cityjson-far-coordinates", ""),
+    "cityjson-far-vertex-describe": ("BadResult", "describe-cityjson-nonfinite-output", ""),
+}
+STRICT = os.environ.get("GEOREF_FG_FUZZ_STRICT") == "1"
+
+
+def known_bug(exc: BaseException) -> str | None:
+    import traceback
+
+    frames = [f for f in traceback.extract_tb(exc.__traceback__) if "/georef_fg/" in f.filename.replace("\\", "/")]
+    if not frames:
+        return None
+    last = frames[-1]
+    where = "georef_fg/" + last.filename.replace("\\", "/").split("/georef_fg/", 1)[1]
+    for bug, (etype, file, func) in KNOWN_BUGS.items():
+        if type(exc).__name__ == etype and where == file and last.name == func:
+            return bug
+    return None
+
+
+#: outcome counts per reader ("read" or the error's class and message shape); written to the JSON file
+#: named by $GEOREF_FG_FUZZ_STATS at the end of the module (tools/bench_fuzz.py)
+STATS: dict[str, Counter] = defaultdict(Counter)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _write_stats():
+    yield
+    out = os.environ.get("GEOREF_FG_FUZZ_STATS")
+    if out:
+        old = json.loads(Path(out).read_text()) if Path(out).is_file() else {}
+        for k, c in STATS.items():
+            merged = Counter(old.get(k, {}))
+            merged.update(c)
+            old[k] = dict(merged)
+        Path(out).write_text(json.dumps(old, indent=1, sort_keys=True))
 
 
 _WORKER = r"""
@@ -98,7 +159,8 @@ for line in sys.stdin:
         res = T.read_or_reject(getattr(importlib.import_module(mod), name), req["path"], **req["kwargs"])
         if req["check"]:
             getattr(T, req["check"])(res)
-        out = {"ok": True}
+        out = {"ok": True, "stats": {k: dict(v) for k, v in T.STATS.items()}}
+        T.STATS.clear()
     except BaseException:
         out = {"ok": False, "detail": traceback.format_exc()[-20000:]}
     proto.write(json.dumps(out) + "\n")
@@ -158,6 +220,8 @@ class NativeWorker:
             what = f"signal {signal.Signals(-rc).name}" if rc < 0 else f"exit code {rc}"
             pytest.fail(f"{func}: reader crashed the process ({what}); stderr tail:\n{tail}")
         out = json.loads(line)
+        for k, c in out.get("stats", {}).items():
+            STATS[k].update(c)
         assert out["ok"], f"{func}: reader raised a non-GeorefError (or gave a bad result):\n{out['detail']}"
 
     def close(self) -> None:
@@ -506,16 +570,44 @@ def trajectory_seeds(fuzz_dir) -> dict[str, bytes]:
 # ---------------------------------------------------------------------------------------------------------
 # sanity of successful reads ("nothing silently wrong")
 # ---------------------------------------------------------------------------------------------------------
+class BadResult(AssertionError):
+    """A reader returned, but its result is wrong ("nothing silently wrong"); `tag` names the kind."""
+
+    def __init__(self, tag: str, detail: str) -> None:
+        super().__init__(f"{tag}: {detail}")
+        self.tag = tag
+
+
 def _check_rejected(result) -> None:
-    assert result is None, "a truncated file was read without an error"
+    if result is not None:
+        raise BadResult("truncated-file-read", "a truncated file was read without an error")
+
+
+#: no coordinate of a local (ENU at the model) frame lies beyond the size of the Earth
+MAX_LOCAL_M = 1.0e7
 
 
 def _check_model(model) -> None:
     if model is None:
         return
+    fmt = str(model.meta.get("format", "model")).lower()
+    if model.frame is not None and not np.all(np.isfinite(model.frame.origin)):
+        raise BadResult(f"{fmt}-frame", f"non-finite frame origin {model.frame.origin}")
     for f in model.facades:
-        assert np.all(np.isfinite(f.polygon)), f"facade {f.id}: non-finite vertices"
-        assert np.all(np.isfinite(f.plane.n)) and np.isfinite(f.plane.d), f"facade {f.id}: non-finite plane"
+        if not (np.all(np.isfinite(f.polygon)) and np.all(np.isfinite(f.plane.n)) and np.isfinite(f.plane.d)):
+            raise BadResult(f"{fmt}-nonfinite", f"facade {f.id}: non-finite vertices or plane")
+        if np.abs(f.polygon).max() > MAX_LOCAL_M:
+            raise BadResult(f"{fmt}-far-coordinates", f"facade {f.id}: local coordinates up to "
+                            f"{np.abs(f.polygon).max():.3g} m (frame origin {model.frame.origin})")
+
+
+def _check_finite_json(info, what: str) -> None:
+    if info is None:
+        return
+    try:
+        json.dumps(info, allow_nan=False)
+    except ValueError:
+        raise BadResult(f"{what}-nonfinite-output", f"NaN/inf in the output {info}") from None
 
 
 def _check_dtm(dtm) -> None:
@@ -539,10 +631,30 @@ def _check_scan(scan) -> None:
 
 def _check_trajectory(tr) -> None:
     if tr is None:
-        return
-    assert len(tr) > 0
+        return  # an empty body (header only) is an empty trajectory, not an error
     assert np.all(np.isfinite(tr.times_s)) and np.all(np.diff(tr.times_s) > 0)
     assert np.all(np.isfinite(tr.t)) and np.all(np.isfinite(tr.theta))
+    assert tr.t.shape == (len(tr), 3) and tr.theta.shape == (len(tr), 3)
+
+
+def _check_finite_json_dtm(info) -> None:
+    """describe_dtm: JSON-able; None stands for 'no valid height' (z_min/z_max), never NaN/inf."""
+    _check_finite_json(info, "describe-dtm")
+
+
+def _check_finite_json_scan(info) -> None:
+    _check_finite_json(info, "describe-scan")
+
+
+def checked(check: Callable[[Any], None], name: str, result: Any) -> None:
+    """Apply a result check; a BadResult whose tag is a registered known bug is counted, not raised."""
+    try:
+        check(result)
+    except BadResult as e:
+        bug = next((b for b, spec in KNOWN_BUGS.items() if spec == ("BadResult", e.tag, "")), None)
+        if bug is None or STRICT:
+            raise
+        STATS[name][f"KNOWN BUG {bug}"] += 1
 
 
 def _write(path: Path, data: bytes) -> Path:
@@ -559,7 +671,7 @@ def test_fuzz_citygml_nrw_bytes(nrw_crop, fuzz_dir, data):
     from georef_fg.io.building_model import read_building_model
 
     p = _write(fuzz_dir / "nrw_bytes.gml", data.draw(mutate_bytes(nrw_crop, text=True)))
-    _check_model(read_or_reject(read_building_model, p))
+    checked(_check_model, "read_building_model", read_or_reject(read_building_model, p))
 
 
 @fuzz_settings(40)
@@ -568,7 +680,7 @@ def test_fuzz_citygml_nrw_elements(nrw_crop, fuzz_dir, data):
     from georef_fg.io.citygml import read_citygml
 
     p = _write(fuzz_dir / "nrw_elements.gml", data.draw(mutate_xml(nrw_crop)))
-    _check_model(read_or_reject(read_citygml, p))
+    checked(_check_model, "read_citygml", read_or_reject(read_citygml, p))
 
 
 @fuzz_settings(8)
@@ -578,7 +690,7 @@ def test_fuzz_citygml_lod3(lod3_seed, fuzz_dir, data):
 
     mutated = data.draw(st.one_of(mutate_bytes(lod3_seed, text=True), mutate_xml(lod3_seed)))
     p = _write(fuzz_dir / "lod3.xml", mutated)
-    _check_model(read_or_reject(read_building_model, p))
+    checked(_check_model, "read_building_model", read_or_reject(read_building_model, p))
 
 
 @fuzz_settings(45)
@@ -595,7 +707,7 @@ def test_fuzz_cityjson(cityjson_seeds, fuzz_dir, data):
         mutated = data.draw(mutate_bytes(json.dumps(doc).encode(), text=True))
     p = _write(fuzz_dir / f"{name}.city.json", mutated)
     reader = data.draw(st.sampled_from([read_building_model, read_cityjson]))
-    _check_model(read_or_reject(reader, p, crs=crs))
+    checked(_check_model, reader.__name__, read_or_reject(reader, p, crs=crs))
 
 
 @fuzz_settings(12)
@@ -606,13 +718,13 @@ def test_fuzz_describe_building_model(nrw_crop, cityjson_seeds, fuzz_dir, data):
     if data.draw(st.booleans()):
         p = _write(fuzz_dir / "describe.gml", data.draw(st.one_of(mutate_bytes(nrw_crop, text=True),
                                                                   mutate_xml(nrw_crop))))
-        crs = None
+        crs, fmt = None, "citygml"
     else:
         doc, crs = cityjson_seeds["denhaag"]
         p = _write(fuzz_dir / "describe.city.json", data.draw(mutate_json(doc, _json_regions(doc))))
+        fmt = "cityjson"
     info = read_or_reject(describe_building_model, p, crs=crs)
-    if info is not None:
-        json.dumps(info, allow_nan=False)  # JSON-able, no NaN
+    checked(lambda i: _check_finite_json(i, f"describe-{fmt}"), "describe_building_model", info)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -623,7 +735,7 @@ def test_fuzz_describe_building_model(nrw_crop, cityjson_seeds, fuzz_dir, data):
 def test_fuzz_geotiff(tif_crop, fuzz_dir, native, data):
     p = _write(fuzz_dir / "crop.tif", data.draw(mutate_bytes(tif_crop, text=False)))
     native.call("georef_fg.io.dtm:read_dtm", p, check="_check_dtm")
-    native.call("georef_fg.io.dtm:describe_dtm", p)
+    native.call("georef_fg.io.dtm:describe_dtm", p, check="_check_finite_json_dtm")
 
 
 @pytest.mark.parametrize("keep", [0, 8, 300, 4096, 200_000, 2_000_000])
@@ -641,7 +753,7 @@ def test_fuzz_trixi_text(trixi_seed, fuzz_dir, data):
 
     p = _write(fuzz_dir / "trixi.txt", data.draw(mutate_bytes(trixi_seed, text=True)))
     _check_dtm(read_or_reject(read_dtm, p, crs="EPSG:25832"))
-    read_or_reject(describe_dtm, p)
+    _check_finite_json_dtm(read_or_reject(describe_dtm, p))
 
 
 @fuzz_settings(50)
@@ -659,7 +771,7 @@ def test_fuzz_xyz_text(xyz_seed, fuzz_dir, data):
             raw = data.draw(mutate_bytes(raw, text=False, max_ops=1))
     p = _write(fuzz_dir / ("grid.xyz.gz" if gz else "grid.xyz"), raw)
     _check_dtm(read_or_reject(read_dtm, p, crs="EPSG:25832"))
-    read_or_reject(describe_dtm, p)
+    _check_finite_json_dtm(read_or_reject(describe_dtm, p))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -671,7 +783,7 @@ def test_fuzz_laz(laz_crop, fuzz_dir, native, data):
     p = _write(fuzz_dir / "crop.laz", data.draw(mutate_bytes(laz_crop, text=False)))
     native.call("georef_fg.io.scans:read_scan", p, require_gps_time=data.draw(st.booleans()), check="_check_scan")
     native.call("test_fuzz_readers:count_chunks", p)
-    native.call("georef_fg.io.scans:describe_scan", p)
+    native.call("georef_fg.io.scans:describe_scan", p, check="_check_finite_json_scan")
 
 
 @pytest.mark.parametrize("keep", [0, 100, 227, 1000, 300_000])

@@ -229,3 +229,16 @@ def test_group_rows():
     idx = np.array([2, 0, 2, 1, 0])
     g = fac.group_rows(idx, 4)
     assert [list(x) for x in g] == [[1, 4], [3], [0, 2], []]
+
+
+def test_plane_prior_factor_residual_and_jacobian():
+    prior = Plane(np.array([0.0, 1.0, 0.1]), 15.0)
+    f = fac.plane_prior_factor(P(0), prior, 0.1, 1.0)
+    v = gtsam.Values()
+    v.insert(P(0), fac.plane_value(prior))
+    assert np.max(np.abs(f.unwhitenedError(v))) < 1e-15
+    other = Plane(np.array([0.2, 1.0, 0.0]), 14.0)
+    v.update(P(0), fac.plane_value(other))
+    e = f.unwhitenedError(v)
+    assert e[2] == pytest.approx(prior.d - other.d) and np.linalg.norm(e[:2]) > 0.1
+    _check_jacobians(f, v)

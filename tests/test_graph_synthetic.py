@@ -103,7 +103,7 @@ def make_scene(K: int = 20, dt: float = 0.1, points_per_plane: int = 12, sigma_p
             asg = Assignment(pb, np.vstack(normals), np.concatenate(offsets), np.concatenate(sig),
                              np.concatenate(idx), tuple(ids), tuple(kinds))
         else:
-            pb = np.zeros((0, 3)) + 1e-3 * k        # distinct arrays per epoch
+            pb = np.zeros((0, 3))
             asg = Assignment.empty()
         po = None
         if pose_obs_sigma is not None:
@@ -111,8 +111,6 @@ def make_scene(K: int = 20, dt: float = 0.1, points_per_plane: int = 12, sigma_p
             nt = rng.normal(0, sp, 3) if pose_obs_noise else np.zeros(3)
             nth = rng.normal(0, so, 3) if pose_obs_noise else np.zeros(3)
             po = PoseObservation(tt[k] + nt, th[k] + nth, sp, so)
-        if pb.shape[0] == 0:
-            pb = np.full((0, 3), float(k))
         ep = Epoch(index=k, time_s=k * dt, points_b=pb, scanner_id=np.zeros(len(pb), dtype=int), pose_obs=po)
         if planes:
             assigner.add(pb, asg)

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-import pytest
 
 from georef_fg.config import deg
 from georef_fg.estimators.graph import factors as fac
 from georef_fg.estimators.graph.builder import GraphBuilder
-from georef_fg.estimators.graph.keys import V, X
+from georef_fg.estimators.graph.keys import X
 from georef_fg.estimators.isam2_filter import ISAM2Filter
 from georef_fg.estimators.registry import get_estimator
 from test_graph_synthetic import constant_velocity_truth, make_config, make_ctx, make_scene

@@ -300,6 +300,10 @@ def test_simulate_cached_reuses_and_never_keeps_a_half_dataset(tmp_path, monkeyp
     with pytest.raises(RuntimeError):
         simulate_cached(sc, cache, epochs=10, seed=13)
     assert sorted(p.name for p in cache.iterdir()) == sorted([a.name, simulate_cached(sc, cache, 20).name])
+    # a changed scenario replaces its stale cached dataset (same seed and epochs), keeps the others
+    sc.write_text("x = 2\n")
+    c = simulate_cached(sc, cache, epochs=10)
+    assert c != a and not a.exists() and len(list(cache.iterdir())) == 2
 
 
 def test_a_fresh_run_removes_stale_estimators(tmp_path):

@@ -79,3 +79,23 @@ def test_reassignment_round_when_assignment_changes():
     assert sm.diagnostics["rounds"] == 2 and sm.diagnostics["assignment_change"][0] > 0.01
     assert np.all(sm.n_points == 60)
     assert np.max(np.abs(sm.positions - scene.truth_t)) < 1e-6
+
+
+def test_batch_optimize_equals_levenberg_marquardt():
+    import gtsam
+
+    from georef_fg.estimators.graph.batch import optimize
+    from georef_fg.estimators.graph.keys import X
+
+    scene = make_scene(K=12, sigma_points=0.03, seed=8, pose_obs_sigma=(0.5, 0.02))
+    filt = ISAM2Filter(smoothed=False)
+    filt.run(scene.epochs, make_ctx(scene, make_config(), t0=scene.truth_t[0] + 0.2))
+    g, v0 = filt.run_data.graph, filt.run_data.values
+    p = gtsam.LevenbergMarquardtParams()
+    p.setRelativeErrorTol(1e-14)
+    p.setAbsoluteErrorTol(1e-14)
+    lm = gtsam.LevenbergMarquardtOptimizer(g, v0, p).optimize()
+    ours = optimize(g, v0, rel_tol=1e-14)
+    assert g.error(ours) <= g.error(lm) * (1 + 1e-9)
+    for k in range(12):
+        np.testing.assert_allclose(ours.atPose3(X(k)).translation(), lm.atPose3(X(k)).translation(), atol=1e-6)

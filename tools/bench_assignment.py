@@ -4,9 +4,14 @@ A ring of 12 box buildings (48 walls) around an 82 m x 30 m courtyard, a flat 1 
 the model lacks; a VLP-16-like scan (16 lines, +-15 deg, 0.2 deg azimuth steps -> 28 800 rays) from a UAV
 8 m above the courtyard, tilted 30 deg down, ray-cast with open3d, 2 cm range noise; voxel-subsampled
 (25 cm) and, like Table 5.1's ~5000 subsampled points, cut to --points at random (seeded).
+With --dataset DIR (e.g. a simulated urban canyon) it also times the epochs of that dataset
+(body-frame epochs from `pipeline.prepare_epochs`, the truth pose perturbed by the given prediction sigmas).
+Both scenes are run with the open3d reference path (`nearest="open3d"`, the path before the grid index) and
+the grid path (default), interleaved in the same process, and the assignments are checked to be identical.
 Prints a table and writes JSON (--json).
 
-    .venv/bin/python tools/bench_assignment.py [--repeat 50] [--points 5000] [--json out.json]
+    .venv/bin/python tools/bench_assignment.py [--repeat 20] [--points 5000] [--dataset DIR --epochs 200]
+        [--json out.json]
 """
 from __future__ import annotations
 
@@ -78,10 +83,58 @@ def scan(model, dtm, clutter, pose, rng):
     return (pw - pose.t) @ pose.R
 
 
+def _same(a, b) -> bool:
+    return (np.array_equal(a.points_b, b.points_b) and np.array_equal(a.plane_index, b.plane_index)
+            and np.array_equal(a.normals, b.normals) and a.plane_ids == b.plane_ids
+            and a.plane_kind == b.plane_kind and a.n_rejected == b.n_rejected)
+
+
+def _compare(name, make, cases, repeat):
+    """Construct both assigners (timed), check equal results on all cases, time them interleaved."""
+    out = {"cases": len(cases), "median_points": float(np.median([len(c[0]) for c in cases]))}
+    asg = {}
+    for mode in ("open3d", "grid"):
+        t0 = time.perf_counter()
+        asg[mode] = make(mode)
+        out[f"construct_{mode}_s"] = time.perf_counter() - t0
+    out["identical"] = all(_same(asg["open3d"].assign(*c), asg["grid"].assign(*c)) for c in cases)
+    per = {m: [] for m in asg}
+    cpu = {m: [] for m in asg}
+    for _ in range(repeat):
+        for mode, a in asg.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            for c in cases:
+                a.assign(*c)
+            per[mode].append(1e3 * (time.perf_counter() - t0) / len(cases))
+            cpu[mode].append(1e3 * (time.process_time() - c0) / len(cases))
+    for mode in asg:
+        out[f"{mode}_ms_per_call"] = {"median": float(np.median(per[mode])), "min": float(np.min(per[mode])),
+                                      "cpu_median": float(np.median(cpu[mode]))}
+    out["speedup_median"] = out["open3d_ms_per_call"]["median"] / out["grid_ms_per_call"]["median"]
+    out["speedup_min"] = out["open3d_ms_per_call"]["min"] / out["grid_ms_per_call"]["min"]
+    g = asg["grid"]._grid
+    if g is not None:
+        nm = no = 0
+        for P, pose, _ in cases:
+            _, m, o = g.nearest(pose.transform(P))
+            nm += m; no += o
+        n = sum(len(c[0]) for c in cases)
+        out["grid_fraction_multi"] = nm / n
+        out["grid_fraction_open3d"] = no / n
+    print(f"{name:10s} {out['median_points']:7.0f} pts  identical={out['identical']}  "
+          f"open3d {out['open3d_ms_per_call']['median']:6.2f} ms (min {out['open3d_ms_per_call']['min']:5.2f})  "
+          f"grid {out['grid_ms_per_call']['median']:6.2f} ms (min {out['grid_ms_per_call']['min']:5.2f})  "
+          f"speed-up x{out['speedup_median']:.2f} (min-based x{out['speedup_min']:.2f})  "
+          f"construct {out['construct_open3d_s']:.2f}/{out['construct_grid_s']:.2f} s")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=50)
+    ap.add_argument("--repeat", type=int, default=20)
     ap.add_argument("--points", type=int, default=5000, help="subsampled points per epoch (0: all)")
+    ap.add_argument("--dataset", default=None, help="a dataset directory (e.g. simulated urban canyon)")
+    ap.add_argument("--epochs", type=int, default=200)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     rng = np.random.default_rng(42)
@@ -90,7 +143,6 @@ def main() -> None:
     raw = scan(model, dtm, clutter, pose, rng)
     cov = np.diag([0.02**2] * 3 + [np.radians(0.05) ** 2] * 3)   # a predicted (filter) covariance
     noise = MeasurementNoise(sigma_ls_model_m=0.017, sigma_ls_dtm_m=0.17)
-    asg = PlaneAssigner(model, dtm, AssignmentConfig(), noise)
 
     def timed(f):
         """(median wall ms, p90 wall ms, median CPU ms of this process: less sensitive to a shared machine)."""
@@ -111,20 +163,41 @@ def main() -> None:
         "raw_points": int(len(raw)), "voxels": int(len(voxel_subsample(raw, 0.25))), "points": int(len(pts)),
         "subsample_ms": timed(lambda: voxel_subsample(raw, 0.25)),
         "closest_facade_ms": timed(lambda: model.closest_facade(pw, kinds=("wall",))),
-        "assign_ms": timed(lambda: asg.assign(pts, pose, cov)),
+        "closest_facade_norefine_ms": timed(lambda: model.closest_facade(pw, kinds=("wall",), refine=False)),
     }
-    a = asg.assign(pts, pose, cov)
-    res["assigned_points"] = a.n_points
-    res["assigned_planes"] = a.n_planes
-    res["assigned_model_planes"] = sum(k == "model" for k in a.plane_kind)
-    res["stats"] = asg.last_stats.__dict__
-    print(f"raw points {res['raw_points']}, voxels {res['voxels']}, used {res['points']}, assigned {a.n_points} "
-          f"to {a.n_planes} planes ({res['assigned_model_planes']} facades)")
-    for k in ("subsample_ms", "closest_facade_ms", "assign_ms"):
-        print(f"{k:20s} median {res[k][0]:7.2f} ms   p90 {res[k][1]:7.2f} ms   CPU median {res[k][2]:7.2f} ms")
-    print("assign without the closest-facade query: "
-          f"~{res['assign_ms'][0] - res['closest_facade_ms'][0]:.2f} ms")
-    print("stats:", res["stats"])
+    for k in ("subsample_ms", "closest_facade_ms", "closest_facade_norefine_ms"):
+        print(f"{k:28s} median {res[k][0]:7.2f} ms   p90 {res[k][1]:7.2f} ms   CPU median {res[k][2]:7.2f} ms")
+    # courtyard: the scan's pose and a few perturbed predictions
+    cases = []
+    for sd_t, sd_r in ((0.0, 0.0), (0.02, 0.05), (0.3, 0.5)):
+        pred = Pose(pose.t + rng.normal(0, sd_t, 3), pose.theta + rng.normal(0, np.radians(sd_r), 3))
+        c = np.diag([max(sd_t, 0.02) ** 2] * 3 + [np.radians(max(sd_r, 0.05)) ** 2] * 3)
+        cases.append((pts, pred, c))
+    res["courtyard"] = _compare("courtyard", lambda m: PlaneAssigner(model, dtm, AssignmentConfig(), noise,
+                                                                     nearest=m), cases, args.repeat)
+    a = PlaneAssigner(model, dtm, AssignmentConfig(), noise)
+    asg = a.assign(pts, pose, cov)
+    res["courtyard"]["stats"] = a.last_stats.__dict__
+    print(f"  courtyard: assigned {asg.n_points} of {len(pts)} to {asg.n_planes} planes")
+    if args.dataset:
+        from georef_fg.io.dataset import load_dataset
+        from georef_fg.pipeline import load_run_config, prepare_epochs
+
+        ds = load_dataset(args.dataset)
+        cfg = load_run_config(ds, None, None)
+        eps = prepare_epochs(ds, cfg, args.epochs)
+        track = ds.truth if ds.truth is not None else ds.pose_info
+        cases = []
+        for k, ep in enumerate(eps):
+            j = min(int(np.searchsorted(track.times_s, ep.time_s)), len(track.times_s) - 1)
+            pred = Pose(track.t[j] + rng.normal(0, 0.03, 3), track.theta[j] + rng.normal(0, np.radians(0.05), 3))
+            c = np.diag([0.03**2] * 3 + [np.radians(0.05) ** 2] * 3)
+            cases.append((ep.points_b, pred, c))
+        res["dataset"] = {"path": str(args.dataset), **_compare(
+            ds.name[:10], lambda m: PlaneAssigner(ds.model, ds.dtm, cfg.assignment, cfg.measurement,
+                                                  tuple(cfg.constraints.facades), nearest=m),
+            cases, max(1, args.repeat // 4))}
+    res["load_average"] = os.getloadavg()
     print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))
     if args.json:
         with open(args.json, "w") as fh:

@@ -12,9 +12,10 @@ epoch in one gtsam.ISAM2 (past poses held at their filtered linearisation point)
 the chain (ECOSYSTEM.md).
 
 diagnostics["smoothed"] ("isam2-smoothed"): the full-history iSAM2's own solution (calculateBestEstimate) or,
-by default, the whole graph the filter built, optimised once (Levenberg-Marquardt) from the filtered states -
-same factors, same assignment, no re-assignment. A GTSAM failure ends the run early: the epochs done,
-complete=False, diagnostics["error"] the EstimationError text (epoch and variable).
+by default, the whole graph the filter built, optimised once from the filtered states (Gauss-Newton steps with a
+Levenberg-Marquardt fallback, graph.batch.optimize) - same factors, same assignment, no re-assignment.
+A GTSAM failure ends the run early: the epochs done, complete=False, diagnostics["error"] the EstimationError
+text (epoch and variable).
 """
 from __future__ import annotations
 
@@ -22,7 +23,6 @@ import logging
 import time
 from typing import Sequence
 
-import gtsam
 import numpy as np
 
 from georef_fg.estimators.base import Epoch, EstimationContext, EstimationResult, ProgressCallback

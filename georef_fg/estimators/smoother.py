@@ -1,7 +1,9 @@
-"""The batch smoother (registry name ``smoother``): the whole graph, Levenberg-Marquardt, re-assignment.
+"""The batch smoother (registry name ``smoother``): the whole graph, batch optimisation, re-assignment.
 
 1. Run the iSAM2 filter (georef_fg.estimators.isam2_filter) for the initial trajectory and the assignments.
-2. Optimise the whole graph (all epochs' factors) with Levenberg-Marquardt from the filtered states.
+2. Optimise the whole graph (all epochs' factors) from the filtered states: Gauss-Newton steps while they
+   decrease the error, Levenberg-Marquardt if one does not (georef_fg.estimators.graph.batch.optimize; gtsam's
+   optimizer objects were measured ~6x slower per iteration on graphs of Python CustomFactors).
 3. Re-assign every epoch with its smoothed pose and marginal covariance; if the share of points whose plane
    changed is >= graph.smoother_assignment_change, rebuild the graph with the new assignment and re-optimise
    (at most graph.smoother_max_rounds rounds).
@@ -20,9 +22,8 @@ import numpy as np
 from georef_fg.errors import EstimationError
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult, ProgressCallback
 from georef_fg.estimators.graph.batch import optimize, trajectory_result
-from georef_fg.estimators.graph.builder import (GraphBuilder, describe_gtsam_error, pose_and_cov, pose_of,
-                                                record_of)
-from georef_fg.estimators.graph.keys import V, X
+from georef_fg.estimators.graph.builder import GraphBuilder, describe_gtsam_error, pose_of, record_of
+from georef_fg.estimators.graph.keys import X
 from georef_fg.estimators.graph.tangent import tangent_cov_to_euler
 from georef_fg.estimators.isam2_filter import ISAM2Filter
 
@@ -60,7 +61,7 @@ def build_graph(epochs: Sequence[Epoch], ctx: EstimationContext, assignments: Se
 
 
 class BatchSmoother:
-    """Levenberg-Marquardt over all epochs, started from the iSAM2 filter, with re-assignment rounds."""
+    """Batch optimisation over all epochs, started from the iSAM2 filter, with re-assignment rounds."""
 
     name = "smoother"
 

@@ -6,9 +6,10 @@ laser-tracker reference and (simulation only) the true trajectory as CSV. Everyt
 world frame (local ENU at the dataset's origin) at load time; the scans are streamed epoch by epoch.
 
 Epoch k covers the GPS times [t_k, t_{k+1}) (the last one [t_K-1, t_K-1 + 1/rate)); a point belongs to the
-epoch whose interval contains its time. Pose angles in the CSV files refer to the project CRS grid axes
-(kappa from grid east); in memory they refer to the world ENU axes (kappa_world = kappa_grid - gamma, the
-meridian convergence at the origin).
+epoch whose interval contains its time. Positions in the CSV files are project-CRS coordinates; the Euler
+angles refer to the local ENU axes at the origin (true north, as a GNSS/IMU gives its heading; the same
+convention as the results files, georef_fg.io.results), not to the grid axes of the projection (they differ
+by the meridian convergence, ~1.5 deg in NRW).
 """
 from __future__ import annotations
 
@@ -182,57 +183,110 @@ def _read_toml(p: Path) -> dict:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as e:
         raise DataError(f"not valid TOML ({e})", p) from None
+    except UnicodeDecodeError as e:
+        raise DataError(f"not UTF-8 text ({e.reason} at byte {e.start})", p) from None
+    except OSError as e:
+        raise DataError(f"cannot read ({e.strerror})", p) from None
 
 
-def _need(d: dict, key: str, src: Path, where: str = "") -> Any:
+MAX_EPOCHS = 10_000_000
+
+
+def _need(d: Any, key: str, src: Path, where: str = "") -> Any:
+    if not isinstance(d, dict):
+        raise DataError(f"'{where.rstrip('.') or key}' must be a table", src)
     if key not in d:
         raise DataError(f"missing key '{where}{key}'", src)
     return d[key]
 
 
-def _file(root: Path, rel: str, what: str) -> Path:
-    p = root / rel
-    if not p.is_file():
+def _table(doc: dict, key: str, src: Path, required: bool = True) -> dict | None:
+    if key not in doc:
+        if required:
+            raise DataError(f"missing table [{key}]", src)
+        return None
+    v = doc[key]
+    if not isinstance(v, dict):
+        raise DataError(f"'{key}' must be a table", src)
+    return v
+
+
+def _str(v: Any, key: str, src: Path) -> str:
+    if not isinstance(v, str) or not v or "\x00" in v:
+        raise DataError(f"'{key}' must be a non-empty string", src)
+    return v
+
+
+def _num(v: Any, key: str, src: Path, positive: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)) \
+            or (positive and not float(v) > 0):
+        raise DataError(f"'{key}' must be a finite{' positive' if positive else ''} number", src)
+    return float(v)
+
+
+def _file(root: Path, rel: Any, what: str, src: Path | None = None, key: str = "file") -> Path:
+    if src is not None:
+        rel = _str(rel, key, src)
+    p = root / str(rel)
+    try:
+        ok = p.is_file()
+    except (OSError, ValueError):
+        ok = False
+    if not ok:
         raise DataError(f"{what} file missing (named in {DATASET_FILE})", p)
     return p
 
 
 def _vec(v: Any, n: int, key: str, src: Path) -> FloatArray:
-    a = np.asarray(v, dtype=float).reshape(-1)
+    try:
+        if isinstance(v, (str, bytes, dict, bool)) or v is None:
+            raise TypeError
+        if isinstance(v, (list, tuple)) and any(isinstance(x, (bool, str, list, dict)) for x in v):
+            raise TypeError
+        a = np.asarray(v, dtype=float).reshape(-1)
+    except (TypeError, ValueError, OverflowError):
+        raise DataError(f"'{key}' must be {n} finite numbers", src) from None
     if a.shape != (n,) or not np.all(np.isfinite(a)):
         raise DataError(f"'{key}' must be {n} finite numbers", src)
     return a
 
 
-def convergence_rad(frame: Any) -> float:
-    from georef_fg.crs import heading_convergence_rad
-
-    return heading_convergence_rad(frame)
+def _finite_track(t: FloatArray, theta: FloatArray | None, path: Path) -> None:
+    bad = ~np.all(np.isfinite(t), axis=1)
+    if theta is not None:
+        bad |= ~np.all(np.isfinite(theta), axis=1)
+    if bad.any():
+        raise DataError(f"row {int(np.flatnonzero(bad)[0]) + 1}: coordinates not convertible to the world frame "
+                        "(out of range for the CRS)", path)
 
 
 def read_pose_csv(path: Path, frame: Any, kind: str) -> PoseTrack:
-    """Pose CSV (project CRS, grid-referenced angles) -> PoseTrack in the world frame."""
+    """Pose CSV (project-CRS positions, ENU-referenced angles) -> PoseTrack in the world frame."""
     from georef_fg.io.trajectory import read_trajectory_csv
 
     tr = read_trajectory_csv(path)
-    t = frame.to_local(tr.t)
+    if len(tr.times_s) == 0:
+        raise DataError("no poses in the file", path)
+    with np.errstate(all="ignore"):
+        t = frame.to_local(tr.t)
     theta = tr.theta.copy()
-    theta[:, 2] = np.asarray((theta[:, 2] - convergence_rad(frame) + np.pi) % (2 * np.pi) - np.pi)
+    _finite_track(t, theta, path)
     return PoseTrack(tr.times_s, t, theta, kind)
 
 
 def write_pose_csv(path: Path, frame: Any, times: FloatArray, t: FloatArray, theta: FloatArray) -> Path:
     from georef_fg.io.trajectory import write_trajectory_csv
 
-    th = np.asarray(theta, float).copy()
-    th[:, 2] = (th[:, 2] + convergence_rad(frame) + np.pi) % (2 * np.pi) - np.pi
-    return write_trajectory_csv(path, times, frame.to_project(t), th)
+    return write_trajectory_csv(path, times, frame.to_project(t), np.asarray(theta, float))
 
 
 def read_reference_csv(path: Path, frame: Any, lever_arm_b: FloatArray) -> ReferenceTrack:
     """CSV with columns time, east, north, up (project CRS); '#' lines ignored; times strictly increasing."""
-    with open(path, newline="", encoding="utf-8", errors="replace") as fh:
-        rows = [(i + 1, r) for i, r in enumerate(csv.reader(fh)) if r and not r[0].lstrip().startswith("#")]
+    try:
+        with open(path, newline="", encoding="utf-8", errors="replace") as fh:
+            rows = [(i + 1, r) for i, r in enumerate(csv.reader(fh)) if r and not r[0].lstrip().startswith("#")]
+    except csv.Error as e:
+        raise DataError(f"not a readable CSV file ({e})", path) from None
     if not rows:
         raise DataError("empty reference file (no header row)", path)
     header = [h.strip() for h in rows[0][1]]
@@ -251,7 +305,10 @@ def read_reference_csv(path: Path, frame: Any, lever_arm_b: FloatArray) -> Refer
         bad = int(np.flatnonzero(~(d > 0))[0]) + 1 if np.any(~(d > 0)) else 0
         raise DataError(f"line {rows[bad + 1][0]}: times must be finite and strictly increasing "
                         "(non-monotonic)", path)
-    return ReferenceTrack(data[:, 0], frame.to_local(data[:, 1:]), np.asarray(lever_arm_b, float))
+    with np.errstate(all="ignore"):
+        xyz = frame.to_local(data[:, 1:]) if len(data) else np.zeros((0, 3))
+    _finite_track(xyz, None, path)
+    return ReferenceTrack(data[:, 0], xyz, np.asarray(lever_arm_b, float))
 
 
 def write_reference_csv(path: Path, frame: Any, times: FloatArray, xyz: FloatArray) -> Path:
@@ -264,32 +321,59 @@ def write_reference_csv(path: Path, frame: Any, times: FloatArray, xyz: FloatArr
 
 
 def _epoch_times(doc: dict, root: Path, src: Path) -> tuple[FloatArray, float | None]:
-    ep = _need(doc, "epochs", src)
-    rate = ep.get("rate_hz")
+    ep = _table(doc, "epochs", src)
+    rate = None if ep.get("rate_hz") is None else _num(ep["rate_hz"], "epochs.rate_hz", src, positive=True)
     if "file" in ep:
-        p = _file(root, ep["file"], "epoch times")
+        p = _file(root, ep["file"], "epoch times", src, "epochs.file")
         try:
             times = np.loadtxt(p, delimiter=",", skiprows=1, usecols=0, ndmin=1, comments="#")
-        except ValueError as e:
+        except (ValueError, IndexError, UnicodeDecodeError) as e:
             raise DataError(f"cannot read epoch times ({e})", p) from None
-        d = np.diff(times)
-        if np.any(~np.isfinite(times)) or np.any(d <= 0):
+        if len(times) == 0 or len(times) > MAX_EPOCHS:
+            raise DataError(f"between 1 and {MAX_EPOCHS} epoch times needed", p)
+        if np.any(~np.isfinite(times)) or np.any(np.diff(times) <= 0):
             raise DataError("epoch times must be finite and strictly increasing (non-monotonic)", p)
-        return times, (float(rate) if rate else None)
+        return times, rate
     if rate is None:
-        raise DataError("[epochs] needs 'rate_hz' and 'count' or 'file'", src)
-    n = int(_need(ep, "count", src, "epochs."))
-    if n < 1 or not rate > 0:
-        raise DataError("[epochs] count must be >= 1 and rate_hz > 0", src)
-    t0 = float(ep.get("start_time_s", 0.0))
-    return t0 + np.arange(n) / float(rate), float(rate)
+        raise DataError("[epochs] needs 'rate_hz' and 'count', or 'file'", src)
+    n = _need(ep, "count", src, "epochs.")
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_EPOCHS:
+        raise DataError(f"'epochs.count' must be an integer between 1 and {MAX_EPOCHS}", src)
+    t0 = _num(ep.get("start_time_s", 0.0), "epochs.start_time_s", src)
+    times = t0 + np.arange(n) / rate
+    if not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
+        raise DataError("epoch times from start_time_s and rate_hz are not strictly increasing (precision)", src)
+    return times, rate
+
+
+def _scanner(s: Any, i: int, root: Path, src: Path) -> ScannerCalibration:
+    w = f"scanners[{i}]."
+    if not isinstance(s, dict):
+        raise DataError(f"'scanners[{i}]' must be a table", src)
+    sid = _need(s, "id", src, w)
+    if isinstance(sid, bool) or not isinstance(sid, int) or not 0 <= sid <= 65535:
+        raise DataError(f"'{w}id' must be an integer 0..65535 (LAS point_source_id)", src)
+    if "R_bs" in s:
+        R = _vec(s["R_bs"] if not isinstance(s["R_bs"], list) else
+                 [x for row in s["R_bs"] for x in (row if isinstance(row, list) else [row])], 9, w + "R_bs", src)
+        R = R.reshape(3, 3)
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise DataError(f"'{w}R_bs' is not a rotation matrix", src)
+    else:
+        R = euler_to_matrix(np.radians(_vec(s.get("boresight_deg", [0, 0, 0]), 3, w + "boresight_deg", src)))
+    f = _str(_need(s, "file", src, w), w + "file", src)
+    name = s.get("name", f"scanner{i}")
+    _file(root, f, f"scan (scanner {name})")
+    return ScannerCalibration(sid, str(name), R, _vec(_need(s, "lever_arm_m", src, w), 3, w + "lever_arm_m", src),
+                              f, str(s.get("type", "")))
 
 
 def load_dataset(path: str | Path, epochs: int | None = None) -> Dataset:
     """Read `dataset.toml` (or a directory holding it) and everything it names into the world frame.
 
     epochs: keep only the first N epochs (and the trajectories up to their end). Missing files, broken
-    files and non-monotonic times are DataError (or ModelFileError) naming the file.
+    files, bad values and non-monotonic times are DataError (or ModelFileError / CRSMismatchError) naming
+    the file.
     """
     from georef_fg.crs import LocalFrame
     from georef_fg.io.building_model import read_building_model
@@ -300,11 +384,16 @@ def load_dataset(path: str | Path, epochs: int | None = None) -> Dataset:
     doc = _read_toml(src)
     if doc.get("format", FORMAT) != FORMAT:
         raise DataError(f"format '{doc.get('format')}' is not '{FORMAT}'", src)
-    fr = _need(doc, "frame", src)
+    fr = _table(doc, "frame", src)
+    crs_text = _str(_need(fr, "crs", src, "frame."), "frame.crs", src)
+    origin = _vec(_need(fr, "origin", src, "frame."), 3, "frame.origin", src)
     try:
-        frame = LocalFrame.from_dict(fr, src)
+        frame = LocalFrame.from_dict({"crs": crs_text, "origin": origin}, src)
+        frame.to_local(origin)
     except GeorefError as e:
         raise DataError(f"[frame]: {e.message}", src) from None
+    except Exception as e:  # pyproj raises a zoo of errors for odd CRS/origin combinations
+        raise DataError(f"[frame]: unusable CRS or origin ({type(e).__name__}: {e})", src) from None
     times, rate = _epoch_times(doc, root, src)
     if epochs is not None:
         times = times[:max(int(epochs), 0)]
@@ -313,24 +402,16 @@ def load_dataset(path: str | Path, epochs: int | None = None) -> Dataset:
     dt = 1.0 / rate if rate else (float(np.median(np.diff(times))) if len(times) > 1 else 1.0)
     t_last = float(times[-1]) + 0.5 * dt
 
-    scanners = []
-    for i, s in enumerate(_need(doc, "scanners", src)):
-        w = f"scanners[{i}]."
-        if "R_bs" in s:
-            R = np.asarray(s["R_bs"], float).reshape(3, 3)
-        else:
-            R = euler_to_matrix(np.radians(_vec(s.get("boresight_deg", [0, 0, 0]), 3, w + "boresight_deg", src)))
-        f = str(_need(s, "file", src, w))
-        _file(root, f, f"scan (scanner {s.get('name', i)})")
-        scanners.append(ScannerCalibration(int(_need(s, "id", src, w)), str(s.get("name", f"scanner{i}")), R,
-                                           _vec(_need(s, "lever_arm_m", src, w), 3, w + "lever_arm_m", src), f,
-                                           str(s.get("type", ""))))
+    scans = doc.get("scanners")
+    if not isinstance(scans, list) or not scans:
+        raise DataError("missing or empty [[scanners]] list", src)
+    scanners = [_scanner(s, i, root, src) for i, s in enumerate(scans)]
     if len({s.id for s in scanners}) != len(scanners):
         raise DataError("scanner ids must be unique", src)
 
-    mfile = _file(root, str(_need(_need(doc, "model", src), "file", src, "model.")), "building model")
+    mfile = _file(root, _need(_table(doc, "model", src), "file", src, "model."), "building model", src, "model.file")
     model = read_building_model(mfile, frame=frame)
-    dfile = _file(root, str(_need(_need(doc, "dtm", src), "file", src, "dtm.")), "DTM")
+    dfile = _file(root, _need(_table(doc, "dtm", src), "file", src, "dtm."), "DTM", src, "dtm.file")
     dtm = read_dtm(dfile, frame=frame)
 
     def cut_track(tr: PoseTrack) -> PoseTrack:
@@ -338,27 +419,33 @@ def load_dataset(path: str | Path, epochs: int | None = None) -> Dataset:
         return PoseTrack(tr.times_s[m], tr.t[m], tr.theta[m], tr.kind)
 
     pose_info = None
-    if "pose_information" in doc:
-        pi = doc["pose_information"]
-        pose_info = cut_track(read_pose_csv(_file(root, str(_need(pi, "file", src, "pose_information.")),
-                                                  "pose information"), frame, str(pi.get("kind", "gnss_imu"))))
+    pi = _table(doc, "pose_information", src, required=False)
+    if pi is not None:
+        f = _file(root, _need(pi, "file", src, "pose_information."), "pose information", src,
+                  "pose_information.file")
+        pose_info = cut_track(read_pose_csv(f, frame, str(pi.get("kind", "gnss_imu"))))
     reference = None
-    if "reference" in doc:
-        rf = doc["reference"]
+    rf = _table(doc, "reference", src, required=False)
+    if rf is not None:
         lever = _vec(rf.get("lever_arm_m", [0, 0, 0]), 3, "reference.lever_arm_m", src)
-        r = read_reference_csv(_file(root, str(_need(rf, "file", src, "reference.")), "reference"), frame, lever)
+        f = _file(root, _need(rf, "file", src, "reference."), "reference", src, "reference.file")
+        r = read_reference_csv(f, frame, lever)
         m = r.times_s <= t_last
         reference = ReferenceTrack(r.times_s[m], r.xyz[m], r.lever_arm_b)
     truth = None
-    if "truth" in doc:
-        truth = cut_track(read_pose_csv(_file(root, str(_need(doc["truth"], "file", src, "truth.")), "truth"),
-                                        frame, "truth"))
-    meta = dict(doc.get("metadata", {}))
-    ip = doc.get("initial_pose")
+    tt = _table(doc, "truth", src, required=False)
+    if tt is not None:
+        f = _file(root, _need(tt, "file", src, "truth."), "truth", src, "truth.file")
+        truth = cut_track(read_pose_csv(f, frame, "truth"))
+    md = doc.get("metadata", {})
+    meta = {k: v for k, v in md.items() if not k.startswith("initial_")} if isinstance(md, dict) else {}
+    ip = _table(doc, "initial_pose", src, required=False)
     if ip is not None:
-        t0 = frame.to_local(_vec(_need(ip, "position", src, "initial_pose."), 3, "initial_pose.position", src))
+        with np.errstate(all="ignore"):
+            t0 = frame.to_local(_vec(_need(ip, "position", src, "initial_pose."), 3, "initial_pose.position", src))
         th0 = np.radians(_vec(_need(ip, "theta_deg", src, "initial_pose."), 3, "initial_pose.theta_deg", src))
-        th0[2] = (th0[2] - convergence_rad(frame) + math.pi) % (2 * math.pi) - math.pi
+        if not (np.all(np.isfinite(t0)) and np.all(np.isfinite(th0))):
+            raise DataError("'initial_pose.position' is not convertible to the world frame", src)
         if "velocity_mps" in ip:
             meta["initial_velocity_mps"] = _vec(ip["velocity_mps"], 3, "initial_pose.velocity_mps", src).tolist()
         if "angular_velocity_degps" in ip:
@@ -370,12 +457,15 @@ def load_dataset(path: str | Path, epochs: int | None = None) -> Dataset:
     else:
         raise DataError("no [initial_pose] and no pose information to start from", src)
     est = None
-    if "estimation" in doc and "file" in doc["estimation"]:
-        est = _file(root, str(doc["estimation"]["file"]), "estimation settings")
-    return Dataset(root=root, name=str(doc.get("name", root.name)), frame=frame, epoch_times_s=times,
+    es = _table(doc, "estimation", src, required=False)
+    if es is not None and "file" in es:
+        est = _file(root, es["file"], "estimation settings", src, "estimation.file")
+    platform = doc.get("platform", "")
+    name = doc.get("name", root.name)
+    return Dataset(root=root, name=str(name), frame=frame, epoch_times_s=times,
                    rate_hz=rate, scanners=scanners, model=model, dtm=dtm, pose_info=pose_info,
                    reference=reference, truth=truth, initial_pose=initial, metadata=meta,
-                   estimation_config_path=est, platform=str(doc.get("platform", "")))
+                   estimation_config_path=est, platform=str(platform))
 
 
 # ---------------------------------------------------------------------------------------- describing

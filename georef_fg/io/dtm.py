@@ -96,7 +96,7 @@ def _read_trixi(path: Path, text: str) -> _Grid:
     try:
         nx, ny = int(float(values[0])), int(float(values[1]))
         nums = np.array(values[2:], dtype=float)
-    except (IndexError, ValueError) as exc:
+    except (IndexError, ValueError, OverflowError) as exc:  # OverflowError: a count of 'inf'
         raise ModelFileError(f"not a valid Trixi DTM text file ({exc})", path) from exc
     if nums.size != nx + ny + nx * ny:
         raise ModelFileError(f"Trixi DTM text file: expected {nx} x, {ny} y and {nx * ny} z values, found "
@@ -106,6 +106,10 @@ def _read_trixi(path: Path, text: str) -> _Grid:
 
 
 def _grid_from_axes(path: Path, xs: FloatArray, ys: FloatArray, z: FloatArray, kind: str) -> _Grid:
+    if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(ys))):
+        raise ModelFileError("NaN or infinite x/y grid coordinates", path)
+    if np.any(np.isinf(z)):
+        raise ModelFileError("infinite height value(s) (use NaN or -9999 for nodata)", path)
     if xs.size > 1 and xs[1] < xs[0]:
         xs, z = xs[::-1], z[:, ::-1]
     if ys.size > 1 and ys[1] < ys[0]:
@@ -144,6 +148,8 @@ def _read_xyz(path: Path, text: str) -> _Grid:
     P = nums.reshape(-1, 3)
     if not np.all(np.isfinite(P[:, :2])):
         raise ModelFileError("'x y z' DTM file contains NaN or infinite coordinates", path)
+    if np.any(np.isinf(P[:, 2])):
+        raise ModelFileError("'x y z' DTM file contains infinite heights (use NaN or -9999 for nodata)", path)
     ux, uy = _sorted_unique(P[:, 0]), _sorted_unique(P[:, 1])
     if ux.size < 2 or uy.size < 2:
         raise ModelFileError("irregular grid: fewer than 2 distinct x or y values", path)

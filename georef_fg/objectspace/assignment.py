@@ -57,6 +57,7 @@ by cell id; within a plane the input order), plane_kind "model" / "dtm" / "const
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -95,16 +96,48 @@ def _jacobian_from_rotated(q: FloatArray, n: FloatArray, E: FloatArray) -> Float
 
 
 def _sigma_from_rotated(q: FloatArray, n: FloatArray, C: FloatArray | None, E: FloatArray,
-                        sigma_ls_m: float) -> tuple[FloatArray, FloatArray]:
-    """(sigma_i (N,) with sigma_LS, sigma_rot_i (N,): the orientation part alone) in metres."""
-    var = np.full(q.shape[0], float(sigma_ls_m) ** 2)
+                        sigma_ls_m: float, mats: tuple[FloatArray, FloatArray] | None = None
+                        ) -> tuple[FloatArray, FloatArray]:
+    """(sigma_i (N,) with sigma_LS, sigma_rot_i (N,): the orientation part alone) in metres.
+
+    a_i = [n_i, (q_i x n_i) E] is linear in the outer product n_i q_i^T: with X_i = [n_i, vec(n_i q_i^T)] (12)
+    and a fixed (12,6) K(E), a_i = X_i K, so a_i C a_i^T = X_i (K C K^T) X_i^T: two (N,12) products.
+    mats: `_sigma_mats(C, E)` if already computed."""
     if C is None:
-        return np.sqrt(var), np.zeros(q.shape[0])
-    a = _jacobian_from_rotated(q, n, E)
-    var += np.einsum("ij,ij->i", a @ C, a)           # einsum: axis-1 sums over 6 columns are slow
-    ar = np.ascontiguousarray(a[:, 3:])
-    var_rot = np.einsum("ij,ij->i", ar @ C[3:, 3:], ar)
+        return np.full(q.shape[0], float(sigma_ls_m)), np.zeros(q.shape[0])
+    A, Ar = mats if mats is not None else _sigma_mats(C, E)
+    X = np.empty((q.shape[0], 12))
+    X[:, :3] = n
+    np.multiply(n[:, :, None], q[:, None, :], out=X[:, 3:].reshape(-1, 3, 3))
+    var = np.einsum("ij,ij->i", X @ A, X)
+    Xr = X[:, 3:]
+    var_rot = np.einsum("ij,ij->i", Xr @ Ar, Xr)
+    var += float(sigma_ls_m) ** 2
     return np.sqrt(np.maximum(var, 0.0)), np.sqrt(np.maximum(var_rot, 0.0))
+
+
+# vec(n q^T) (index 3a + b for n_a q_b) -> q x n
+_CROSS_MAP = np.zeros((9, 3))
+_CROSS_MAP[7, 0], _CROSS_MAP[5, 0] = 1.0, -1.0     # c0 = n2 q1 - n1 q2
+_CROSS_MAP[2, 1], _CROSS_MAP[6, 1] = 1.0, -1.0     # c1 = n0 q2 - n2 q0
+_CROSS_MAP[3, 2], _CROSS_MAP[1, 2] = 1.0, -1.0     # c2 = n1 q0 - n0 q1
+
+
+def _sigma_mats(C: FloatArray, E: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(K C K^T (12,12), Kr C_rot Kr^T (9,9)) for _sigma_from_rotated, K (12,6) with
+    [n, vec(n q^T)] K = [n, (q x n) E]."""
+    Kr = _CROSS_MAP @ E
+    K = np.zeros((12, 6))
+    K[0, 0] = K[1, 1] = K[2, 2] = 1.0
+    K[3:, 3:] = Kr
+    return K @ C @ K.T, Kr @ C[3:, 3:] @ Kr.T
+
+
+def _rate_matrix(theta: FloatArray) -> FloatArray:
+    """conventions.world_angular_rate_matrix with scalar math (columns e_x, e_y, e_z of the Euler axes)."""
+    _, p, k = (float(x) for x in theta)
+    cp, sp, ck, sk = math.cos(p), math.sin(p), math.cos(k), math.sin(k)
+    return np.array([[ck * cp, -sk, 0.0], [sk * cp, ck, 0.0], [-sp, 0.0, 1.0]])
 
 
 def _check_cov(pose_cov: FloatArray | None) -> FloatArray | None:
@@ -162,6 +195,32 @@ def group_median(x: FloatArray, group: np.ndarray, n_groups: int) -> FloatArray:
     hi = starts[ok] + counts[ok] // 2
     med[ok] = 0.5 * (xs[lo] + xs[hi])
     return med
+
+
+def _median_contiguous(x: FloatArray, grp: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> FloatArray:
+    """group_median for non-empty groups in sorted order (grp non-decreasing); lo/hi: the median positions
+    starts + (counts - 1) // 2 and starts + counts // 2. Same sort key, same values as group_median."""
+    lo_x, hi_x = float(x.min()), float(x.max())
+    if np.isfinite(lo_x) and np.isfinite(hi_x) and lo.size * (hi_x - lo_x + 1.0) < 1e6:
+        w = (hi_x - lo_x) + 1.0
+        xs = x[np.argsort(grp * w + (x - lo_x))]
+    else:
+        xs = x[np.lexsort((x, grp))]
+    return 0.5 * (xs[lo] + xs[hi])
+
+
+def _robust_contiguous(s: FloatArray, grp: np.ndarray, counts: np.ndarray, k: float, sigma_rot_m: FloatArray
+                       ) -> np.ndarray:
+    """robust_inliers for sorted groups (grp non-decreasing, counts (G,) > 0), floor MAD_SCALE_FLOOR_M."""
+    starts = np.cumsum(counts) - counts
+    lo = starts + (counts - 1) // 2
+    hi = starts + counts // 2
+    med = _median_contiguous(s, grp, lo, hi)
+    dev = np.abs(s - med[grp])
+    mad = _median_contiguous(dev, grp, lo, hi)
+    scale = np.maximum(_MAD_TO_SIGMA * mad, MAD_SCALE_FLOOR_M)[grp]
+    np.maximum(scale, sigma_rot_m, out=scale)
+    return dev <= k * scale
 
 
 def robust_inliers(s: FloatArray, group: np.ndarray, n_groups: int, k: float,
@@ -432,6 +491,7 @@ class FacadeGrid:
             self.special = np.zeros(F, dtype=bool)
             self.start = np.zeros(2, dtype=np.int64)
             self.cell_facades = np.zeros(0, dtype=np.int64)
+            self._finish()
             return
         rings = [np.asarray(facades[i].polygon, dtype=float)[:, :2] for i in use]
         allxy = np.vstack(rings)
@@ -486,6 +546,7 @@ class FacadeGrid:
         self.special = self.irregular | ~poly.convex
         single[np.unique(cells[self.special[fac]])] = -2      # ... and so are non-convex ones
         self.single = single
+        self._finish()
         if self.irregular.any():
             log.debug("%d facades with a triangulation that does not cover the polygon: open3d decides near them",
                       int(self.irregular.sum()))
@@ -499,11 +560,21 @@ class FacadeGrid:
         ans = scene.compute_closest_points(o3d.core.Tensor((points_w - off).astype(np.float32)))
         return TF[ans["primitive_ids"].numpy().astype(np.int64)]
 
+    def _finish(self) -> None:
+        """Constants of `cells`."""
+        self._g0 = np.array([self.x0, self.y0])
+        self._inv_cell = 1.0 / self.cell_m
+        self._gmax = np.array([self.nx - 1.0, self.ny - 1.0])
+        self._gstride = np.array([1.0, float(self.nx)])
+
     def cells(self, points_w: FloatArray) -> np.ndarray:
         """(N,) grid cell of world points (N,3); far points get an (empty) border cell."""
-        ij = np.floor((points_w[:, :2] - (self.x0, self.y0)) * (1.0 / self.cell_m))
-        np.clip(ij, 0.0, (self.nx - 1, self.ny - 1), out=ij)
-        return (ij[:, 1] * self.nx + ij[:, 0]).astype(np.int64)
+        ij = points_w[:, :2] - self._g0
+        ij *= self._inv_cell
+        np.floor(ij, out=ij)
+        np.maximum(ij, 0.0, out=ij)
+        np.minimum(ij, self._gmax, out=ij)
+        return (ij @ self._gstride).astype(np.int64)
 
     def nearest(self, points_w: FloatArray) -> tuple[np.ndarray, int, int]:
         """(facade_idx (N,) -- the open3d nearest facade wherever the assigner could keep the point, -1 where it
@@ -712,7 +783,8 @@ class PlaneAssigner:
             n_nonfinite = int(N - finite.sum())
             P = P[finite]
         C = _check_cov(pose_cov)
-        E = world_angular_rate_matrix(pose.theta)
+        E = _rate_matrix(pose.theta)
+        mats = _sigma_mats(C, E) if C is not None else None
         Q = P @ pose.R.T                   # rotated lever arms R p_b
         Pw = Q + pose.t
         M = P.shape[0]
@@ -733,7 +805,7 @@ class PlaneAssigner:
             n = np.take(self._poly.normals, f, axis=0)
             pw = np.take(Pw, cand, axis=0)
             s = np.einsum("ij,ij->i", pw, n) - np.take(self._poly.d, f)
-            sig, srot = _sigma_from_rotated(np.take(Q, cand, axis=0), n, C, E, noise.sigma_ls_model_m)
+            sig, srot = _sigma_from_rotated(np.take(Q, cand, axis=0), n, C, E, noise.sigma_ls_model_m, mats)
             gate = np.minimum(cfg.gate_k_sigma * sig + cfg.generalisation_allowance_m, cfg.max_gate_m)
             g = np.flatnonzero(np.abs(s) <= gate)
             cand, f, s, srot, pw = cand[g], f[g], s[g], srot[g], np.take(pw, g, axis=0)
@@ -752,20 +824,27 @@ class PlaneAssigner:
         cells = np.zeros(0, dtype=np.int64)
         cell_n = np.zeros((0, 3))
         cell_d = np.zeros(0)
+        direct = self.dtm is not None and 0 < int(getattr(self.dtm, "n_cells", 0)) <= _MAX_CACHED_CELLS
         if self.dtm is not None:
             rest = np.flatnonzero(label < 0)
             if rest.size:
                 cid = self._dtm_cell_id(np.take(Pw[:, :2], rest, axis=0))
                 ok = np.flatnonzero(cid >= 0)
                 rest, cid = rest[ok], cid[ok]
-            if rest.size:
+            if rest.size and direct:
+                # cached cell planes: the label is F + cell id itself (same order as ranks), no np.unique
+                rank = cid
+                n, dd = self._cell_planes(cid)
+                s = np.einsum("ij,ij->i", np.take(Pw, rest, axis=0), n) - dd
+            elif rest.size:
                 cells, rank = np.unique(cid, return_inverse=True)
                 rank = rank.reshape(-1)
                 cell_n, cell_d = self._cell_planes(cells)
                 n = np.take(cell_n, rank, axis=0)
                 s = np.einsum("ij,ij->i", np.take(Pw, rest, axis=0), n) - np.take(cell_d, rank)
+            if rest.size:
                 # pose part only: dtm_gate_m is the DTM's own tolerance (module docstring, step 3)
-                sig, srot = _sigma_from_rotated(np.take(Q, rest, axis=0), n, C, E, 0.0)
+                sig, srot = _sigma_from_rotated(np.take(Q, rest, axis=0), n, C, E, 0.0, mats)
                 gate = np.minimum(np.maximum(cfg.dtm_gate_m, cfg.gate_k_sigma * sig), cfg.max_gate_m)
                 g = np.flatnonzero(np.isfinite(s) & (np.abs(s) <= gate))
                 rest, rank, s, srot = rest[g], rank[g], s[g], srot[g]
@@ -788,7 +867,9 @@ class PlaneAssigner:
             np.not_equal(lab[1:], lab[:-1], out=new[1:])
             grp = np.cumsum(new) - 1
             labels = lab[new]
-            keep = robust_inliers(s_all[sel], grp, labels.size, cfg.mad_k, sigma_rot_m=srot_all[sel])
+            g_start = np.flatnonzero(new)
+            g_count = np.diff(np.append(g_start, lab.size))
+            keep = _robust_contiguous(s_all[sel], grp, g_count, cfg.mad_k, srot_all[sel])
             n_mad = int(sel.size - keep.sum())
             sel, grp = sel[keep], grp[keep]
             counts = np.bincount(grp, minlength=labels.size)
@@ -809,9 +890,15 @@ class PlaneAssigner:
         is_model = planes < F
         fm = planes[is_model]
         cr = planes[~is_model] - F
-        pn = np.vstack([self._poly.normals[fm], cell_n[cr]])
-        pd = np.concatenate([self._poly.d[fm], cell_d[cr]])
-        ids = tuple(self._facade_ids[i] for i in fm) + tuple(f"dtm:{int(c)}" for c in cells[cr])
+        if direct:
+            cells_used = cr
+            cn, cd = self._cell_planes(cr) if cr.size else (cell_n, cell_d)
+        else:
+            cells_used = cells[cr]
+            cn, cd = cell_n[cr], cell_d[cr]
+        pn = np.vstack([self._poly.normals[fm], cn])
+        pd = np.concatenate([self._poly.d[fm], cd])
+        ids = tuple(self._facade_ids[i] for i in fm) + tuple(f"dtm:{c}" for c in cells_used.tolist())
         kinds = tuple(self._facade_kind[i] for i in fm) + ("dtm",) * int(cr.size)
         sigma_plane = np.where(is_model, noise.sigma_ls_model_m, noise.sigma_ls_dtm_m)
         n_assigned_model = int(is_model[pidx].sum())

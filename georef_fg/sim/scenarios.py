@@ -121,7 +121,7 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     """Simulate a scenario into `out_dir` (created; existing dataset files are overwritten). Returns out_dir."""
     from georef_fg.crs import make_local_frame
     from georef_fg.io.citygml import write_citygml
-    from georef_fg.io.dataset import (DATASET_FILE, FORMAT, FORMAT_VERSION, LazStreamWriter, convergence_rad,
+    from georef_fg.io.dataset import (DATASET_FILE, FORMAT, FORMAT_VERSION, LazStreamWriter,
                                       write_mesh_ply, write_pose_csv, write_reference_csv)
     from georef_fg.io.dtm import write_geotiff
     from georef_fg.objectspace.dtm import DTM
@@ -137,6 +137,12 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / DATASET_FILE).unlink(missing_ok=True)   # written last: marks a complete dataset
+    stale = [out / n for n in ("model.gml", "dtm.tif", "pose_information.csv", "reference_laser_tracker.csv",
+                               "estimation.toml")]
+    stale += list((out / "scans").glob("*.laz")) + list((out / "truth").glob("*"))
+    for p in stale:          # files of an earlier simulation into the same folder
+        if p.is_file():
+            p.unlink()
     frame = make_local_frame(sim.frame.crs, sim.frame.origin)
 
     world = build_world(cfg, seed, scenario_path, frame)
@@ -188,10 +194,8 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
         doc["reference"] = {"file": "reference_laser_tracker.csv", "kind": "laser_tracker",
                             "lever_arm_m": list(sim.poses.tracker.lever_arm_m)}
     doc["truth"] = {"file": "truth/trajectory.csv", "simulation_only": True}
-    th0_grid = th0.copy()
-    th0_grid[2] = (th0_grid[2] + convergence_rad(frame) + math.pi) % (2 * math.pi) - math.pi
     doc["initial_pose"] = {"position": [float(v) for v in frame.to_project(t0)],
-                           "theta_deg": [float(v) for v in np.degrees(th0_grid)],
+                           "theta_deg": [float(v) for v in np.degrees(th0)],
                            "velocity_mps": [float(v) for v in traj_full.velocity[0]],
                            "angular_velocity_degps": [float(v) for v in np.degrees(traj_full.theta_rate[0])],
                            "source": sim.poses.initial.mode}

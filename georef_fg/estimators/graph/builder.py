@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from georef_fg.conventions import FloatArray, Plane, Pose, from_gtsam_pose, to_gtsam_pose
+from georef_fg.conventions import FloatArray, Plane, Pose
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult
 from georef_fg.estimators.graph import factors as fac
 from georef_fg.estimators.graph.keys import PlaneKeys, V, X, key_name
@@ -88,7 +88,8 @@ class GraphBuilder:
         if self.relation != "vertical" and self.constraint_ids:
             ref = cfg.constraints.reference_facade
             if ref is None or ctx.model is None:
-                raise ValueError(f"constraint relation {self.relation!r} needs constraints.reference_facade and the model")
+                raise ValueError(f"constraint relation {self.relation!r} needs constraints.reference_facade "
+                                 "and the model")
             self.reference_normal = np.asarray(ctx.model.facade(ref).plane.n, dtype=float)
         self.planes = PlaneKeys() if planes is None else planes    # shared when a graph is rebuilt
         self._planes_in_graph: set[str] = set()
@@ -242,13 +243,13 @@ def describe_gtsam_error(exc: BaseException) -> str | None:
 #: relinearisation threshold of the Pose3 translation part, as a multiple of the rotation threshold (m per rad).
 #: The Jacobians of the point, pose-prior and motion factors w.r.t. the Pose3 tangent depend on R only
 #: (d(R p + t) = R(-[p]x omega + v)); translation deltas matter only through the coupling of omega and v in
-#: Pose3's Exp (error <= |omega| |v| / 2 = 2.5 thr^2 m). V enters the motion factor linearly: never relinearised.
-TRANSLATION_RELINEARIZE_FACTOR = 5.0
+#: Pose3 Exp (error <= |omega| |v| / 2 <= 10 thr^2 m). V enters the motion factor linearly: never relinearised.
+TRANSLATION_RELINEARIZE_FACTOR = 20.0
 _NEVER = 1e12
 
 
 def relinearize_thresholds(threshold: float) -> gtsam.ISAM2ThresholdMap:
-    """Per-type thresholds: X [rotation `threshold` rad, translation 5 x threshold m], V never,
+    """Per-type thresholds: X [rotation `threshold` rad, translation 20 x threshold m], V never,
     P (plane normal rad, distance m) `threshold`."""
     m = gtsam.ISAM2ThresholdMap()
     m.insert(("x", np.array([threshold] * 3 + [TRANSLATION_RELINEARIZE_FACTOR * threshold] * 3)))

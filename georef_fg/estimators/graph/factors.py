@@ -136,7 +136,8 @@ def _pose_rows(a: FloatArray, pb: FloatArray) -> FloatArray:
     return J
 
 
-def _point_plane_error(pb: FloatArray, n: FloatArray, d: FloatArray, key: int, robust: tuple[str, float, FloatArray] | None,
+def _point_plane_error(pb: FloatArray, n: FloatArray, d: FloatArray, key: int,
+                       robust: tuple[str, float, FloatArray] | None,
                        this: gtsam.CustomFactor, values: gtsam.Values, H) -> FloatArray:
     T = values.atPose3(key)
     R = T.rotation().matrix()
@@ -276,10 +277,30 @@ def plane_relation_factor(plane_key: int, relation: str, reference_normal: Float
     return gtsam.CustomFactor(noise, [plane_key], partial(_plane_relation_error, np.ascontiguousarray(U), plane_key))
 
 
+def _plane_prior_error(B0: FloatArray, n0: FloatArray, g0: float, kp: int, this, values: gtsam.Values,
+                       H) -> FloatArray:
+    pl = values.atOrientedPlane3(kp)
+    u = pl.normal()
+    e = np.empty(3)
+    e[0:2] = B0.T @ (u.point3() - n0)
+    e[2] = pl.distance() - g0
+    if H is not None:
+        J = np.zeros((3, 3))
+        J[0:2, 0:2] = B0.T @ u.basis()
+        J[2, 2] = 1.0
+        H[0] = J
+    return e
+
+
 def plane_prior_factor(plane_key: int, plane: Plane, sigma_normal_rad: float, sigma_d_m: float):
-    """Weak prior (gauge) on a plane variable: tangent sigmas [normal (2) rad, distance m]."""
+    """Weak prior (gauge) on a plane variable: e = [B0^T (n - n0), g - g0] (B0 the Unit3 basis at the prior
+    normal n0, g = -d), sigmas [normal (2) rad, distance m]."""
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_normal_rad, sigma_normal_rad, sigma_d_m]))
-    return gtsam.PriorFactorOrientedPlane3(plane_key, plane_value(plane), noise)
+    v = plane_value(plane)
+    u = v.normal()
+    return gtsam.CustomFactor(noise, [plane_key], partial(_plane_prior_error, np.asarray(u.basis()).copy(),
+                                                          np.asarray(u.point3()).copy(), float(v.distance()),
+                                                          plane_key))
 
 
 def euler_pose_prior_factor(key: int, t: FloatArray, theta: FloatArray, sigmas: FloatArray,

@@ -43,6 +43,7 @@ class _Backend:
             self.fls = None
             self.frozen = gtsam.KeyList()
         else:
+            params.findUnusedFactorSlots = True           # reuse the slots of marginalised factors
             self.fls = gtsam.IncrementalFixedLagSmoother(float(lag_s), params)
             self.isam = None
 
@@ -111,7 +112,8 @@ def _iterate(be: _Backend, k: int, lin: gtsam.Pose3, gcfg) -> tuple[gtsam.Pose3,
 def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: float | None, name: str,
                     progress: ProgressCallback | None = None, keep_factors: bool = False,
                     record_leaving: bool = False) -> IncrementalRun:
-    """The loop; keep_factors also collects every factor and the filtered values (for a batch pass)."""
+    """The loop; keep_factors also collects every factor, the filtered values and the assignments (for a batch
+    pass); without it the memory per epoch is a small record and the outputs (constant for the fixed lag)."""
     t_start = time.perf_counter()
     gcfg = ctx.config.graph
     b = GraphBuilder(ctx)
@@ -166,7 +168,7 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
             be.freeze(X(k), V(k))
         except (RuntimeError, IndexError) as exc:   # gtsam: IndeterminantLinearSystemException, missing keys
             var = describe_gtsam_error(exc) or key_name(X(k - 1) if stage == "prediction" else X(k))
-            out.error = EstimationError(f"{name}: {stage} failed at epoch {ep.index} (variable {var}): {exc}",
+            out.error = EstimationError(f"{stage} failed at epoch {ep.index} (variable {var}): {str(exc).strip()}",
                                         source=name, epoch=ep.index, variable=var)
             log.warning("%s", out.error)
             break
@@ -178,7 +180,8 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
             out.values.insert(V(k), vel_prev)
             out.values.insert(new_planes)
         out.records.append(record_of(ep, asg))
-        out.assignments.append(asg)
+        if keep_factors:                                   # (the smoother re-assigns from these)
+            out.assignments.append(asg)
         out.filtered.append((t, th, C))
         out.iterations.append(n_upd)
         if progress is not None:

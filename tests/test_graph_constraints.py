@@ -1,0 +1,46 @@
+"""Constraint facades in the graph estimators: plane variable initialised from its first epoch, coplanarity,
+verticality; the estimated plane converges to the true one."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from georef_fg.config import ConstraintConfig
+from georef_fg.conventions import Plane
+from georef_fg.estimators.graph.builder import fit_plane
+from georef_fg.estimators.graph.factors import plane_from_value
+from georef_fg.estimators.isam2_filter import ISAM2Filter
+from georef_fg.estimators.smoother import BatchSmoother
+from test_graph_synthetic import BOX_PLANES, make_config, make_ctx, make_scene
+
+PLANES = BOX_PLANES[:2] + (("wall_n", BOX_PLANES[2][1], "constraint"),) + BOX_PLANES[3:]
+
+
+def test_fit_plane_full_and_degenerate():
+    rng = np.random.default_rng(1)
+    pl = Plane(np.array([0.0, 1.0, 0.0]), 15.0)
+    P = np.column_stack([rng.uniform(-5, 5, 20), np.full(20, 15.0), rng.uniform(0, 10, 20)])
+    f = fit_plane(P, np.array([0.1, 0.99, 0.0]))
+    np.testing.assert_allclose(f.n, pl.n, atol=1e-12)
+    assert f.d == pytest.approx(15.0)
+    line = np.column_stack([np.zeros(10), np.full(10, 15.0), np.linspace(0, 9, 10)])   # collinear (profile)
+    f2 = fit_plane(line, np.array([0.2, 0.98, 0.0]))
+    assert abs(f2.n @ np.array([0.0, 0.0, 1.0])) < 1e-12 and f2.n[1] > 0.9
+
+
+@pytest.mark.parametrize("estimator", [ISAM2Filter, BatchSmoother])
+def test_constraint_plane_estimated_and_vertical(estimator):
+    scene = make_scene(K=15, sigma_points=0.01, planes=PLANES, seed=3)
+    cfg = make_config().model_copy(update={"constraints": ConstraintConfig(facades=("wall_n",))})
+    est = estimator()
+    res = est.run(scene.epochs, make_ctx(scene, cfg))
+    assert res.complete
+    err = np.linalg.norm(res.positions - scene.truth_t, axis=1)
+    assert err[-1] < 0.02
+    if isinstance(est, ISAM2Filter):
+        run = est.run_data
+        key = run.builder.planes.key("wall_n")
+        pl = plane_from_value(run.backend.fls.calculateEstimate().atOrientedPlane3(key))
+        assert abs(pl.n[2]) < 1e-5                            # verticality (near-perfect measurement rows)
+        assert np.degrees(np.arccos(min(1.0, pl.n @ np.array([0.0, 1.0, 0.0])))) < 0.2
+        assert pl.d == pytest.approx(15.0, abs=0.02)
