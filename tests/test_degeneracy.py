@@ -205,3 +205,24 @@ def test_config_validation():
         DegeneracyConfig(sigma_max_position_m=0.0)
     with pytest.raises(ValueError):
         DegeneracyConfig(axis_share=0.0)
+
+
+def test_yaw_rotation_of_scene_and_pose_keeps_the_eigenvalues(rng):
+    """Rotating world and pose about the vertical by a: n' = Rz n, theta' = theta + (0, 0, a); the rows become
+    [n^T Rz^T, same rotational part] (E(theta') = Rz E(theta)), so N' = T N T^T, T = diag(Rz, I): same spectrum."""
+    from georef_fg.conventions import rot_z
+
+    theta = np.array([0.03, -0.02, 0.4])
+    q = rng.uniform(-10, 10, (60, 3))
+    n = rng.normal(size=(60, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    P = _rows_to_body(q, theta)
+    a = 1.1
+    theta2 = theta + np.array([0.0, 0.0, a])
+    n2 = n @ rot_z(a).T
+    r1 = analyse_epoch(P, n, 0.05, T0, theta)
+    r2 = analyse_epoch(P, n2, 0.05, T0 + 5.0, theta2)
+    np.testing.assert_allclose(r2.eigenvalues, r1.eigenvalues, rtol=1e-9)
+    T = np.eye(6)
+    T[:3, :3] = rot_z(a)
+    np.testing.assert_allclose(r2.information, T @ r1.information @ T.T, rtol=1e-9, atol=1e-6)

@@ -10,7 +10,8 @@ raises a `GeorefError` that names its source; any other exception, a hang beyond
 deadline (SIGALRM) or a crash fails.
 
 Bounded and reproducible for CI: derandomized hypothesis, no example database, `max_examples` per test
-(scaled by $GEOREF_FG_FUZZ_SCALE, default 1, for longer local runs).
+(scaled by $GEOREF_FG_FUZZ_SCALE, default 1, for longer local runs; $GEOREF_FG_FUZZ_RANDOM=1 explores new
+examples; tools/bench_fuzz.py runs it and tabulates the outcomes).
 """
 from __future__ import annotations
 
@@ -38,7 +39,9 @@ DEADLINE_S = 15.0  # hard per-example limit (shared 2-core CI machine); a read o
 
 
 def fuzz_settings(n: int) -> settings:
-    return settings(max_examples=max(1, int(n * SCALE)), derandomize=True, database=None, deadline=None,
+    """n examples (x SCALE), derandomized (CI) unless $GEOREF_FG_FUZZ_RANDOM=1 (exploration runs)."""
+    return settings(max_examples=max(1, int(n * SCALE)), derandomize=os.environ.get("GEOREF_FG_FUZZ_RANDOM") != "1",
+                    database=None, deadline=None,
                     print_blob=False,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                            HealthCheck.filter_too_much])
@@ -110,6 +113,13 @@ KNOWN_BUGS: dict[str, tuple[str, str, str]] = {
     # goes to 5e304 and every facade lies 12 700 km below it; describe gives bounds inf, areas 1e7 m^2
     "cityjson-far-vertex": ("BadResult", "cityjson-far-coordinates", ""),
     "cityjson-far-vertex-describe": ("BadResult", "describe-cityjson-nonfinite-output", ""),
+    # H1 io/cityjson.py read_cityjson: a CityObject "type" that is a list (TypeError: unhashable) or
+    # "parents" that is a number (TypeError: not subscriptable) or a non-empty object (KeyError: 0)
+    "cityjson-object-type-or-parents-type": ("TypeError", "georef_fg/io/cityjson.py", "read_cityjson"),
+    "cityjson-parents-object": ("KeyError", "georef_fg/io/cityjson.py", "read_cityjson"),
+    # H1 io/citygml.py default_frame (used by read_cityjson): "transform": {"translate": 1e308} gives
+    # finite vertices whose bbox centre overflows: OverflowError: cannot convert float infinity to integer
+    "cityjson-frame-overflow": ("OverflowError", "georef_fg/io/citygml.py", "default_frame"),
 }
 STRICT = os.environ.get("GEOREF_FG_FUZZ_STRICT") == "1"
 
@@ -144,6 +154,7 @@ def _write_stats():
             merged.update(c)
             old[k] = dict(merged)
         Path(out).write_text(json.dumps(old, indent=1, sort_keys=True))
+    STATS.clear()  # the dataset module shares this dict
 
 
 _WORKER = r"""

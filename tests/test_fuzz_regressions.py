@@ -142,3 +142,39 @@ def test_cityjson_far_vertex(data_dir, tmp_path):
         return  # rejecting the file is a fix
     assert max(np.abs(f.polygon).max() for f in model.facades) < MAX_LOCAL_M  # or dropping the vertex's faces
     json.dumps(describe_building_model(p, crs="EPSG:28992+5709"), allow_nan=False)
+
+
+def _denhaag(data_dir: Path) -> dict:
+    return json.loads((data_dir / "cityjson" / "denhaag_DH_01_subs.city.json").read_text())
+
+
+def _mutate_object_type(doc: dict) -> None:
+    oid = next(k for k, o in doc["CityObjects"].items() if o["type"] == "Building")
+    doc["CityObjects"][oid]["type"] = ["Building"]
+
+
+def _mutate_parents(value):
+    def f(doc: dict) -> None:
+        oid = next(k for k, o in doc["CityObjects"].items() if o.get("parents"))
+        doc["CityObjects"][oid]["parents"] = value
+    return f
+
+
+def _mutate_translate(doc: dict) -> None:
+    doc["transform"]["translate"] = 1e308
+
+
+@pytest.mark.xfail(strict=True, reason="H1 io/cityjson.py read_cityjson / io/citygml.py default_frame: "
+                   "TypeError, KeyError or OverflowError instead of ModelFileError (KNOWN_BUGS cityjson-*)")
+@pytest.mark.parametrize("mutate", [_mutate_object_type, _mutate_parents(-1), _mutate_parents({"type": "Building"}),
+                                    _mutate_translate],
+                         ids=["type-list", "parents-int", "parents-object", "translate-1e308"])
+def test_cityjson_malformed_values_raise_model_file_error(data_dir, tmp_path, mutate):
+    from georef_fg.io.cityjson import read_cityjson
+
+    doc = _denhaag(data_dir)
+    mutate(doc)
+    p = tmp_path / "bad.city.json"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(GeorefError):
+        read_cityjson(p, crs="EPSG:28992+5709")

@@ -11,7 +11,7 @@ the grid path (default), interleaved in the same process, and the assignments ar
 Prints a table and writes JSON (--json).
 
     .venv/bin/python tools/bench_assignment.py [--repeat 20] [--points 5000] [--dataset DIR --epochs 200]
-        [--json out.json]
+        [--baseline OLD_assignment.py] [--json out.json]
 """
 from __future__ import annotations
 
@@ -89,15 +89,35 @@ def _same(a, b) -> bool:
             and a.plane_kind == b.plane_kind and a.n_rejected == b.n_rejected)
 
 
+_BASELINE = None
+
+
+def _load_baseline(path):
+    """An older assignment.py (e.g. `git show REV:georef_fg/objectspace/assignment.py > old.py`) as a module."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("assignment_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["assignment_baseline"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def _compare(name, make, cases, repeat):
-    """Construct both assigners (timed), check equal results on all cases, time them interleaved."""
+    """Construct the assigners (timed), check equal results on all cases, time them interleaved.
+    make(mode) -> assigner for mode "open3d" / "grid"; with --baseline also the old module's assigner."""
     out = {"cases": len(cases), "median_points": float(np.median([len(c[0]) for c in cases]))}
     asg = {}
-    for mode in ("open3d", "grid"):
+    modes = (("baseline",) if _BASELINE is not None else ()) + ("open3d", "grid")
+    for mode in modes:
         t0 = time.perf_counter()
         asg[mode] = make(mode)
+        if mode == "baseline":
+            asg[mode].assign(*cases[0])       # its first call imports open3d and builds the BVH
         out[f"construct_{mode}_s"] = time.perf_counter() - t0
-    out["identical"] = all(_same(asg["open3d"].assign(*c), asg["grid"].assign(*c)) for c in cases)
+    out["identical"] = all(all(_same(asg["grid"].assign(*c), asg[m].assign(*c)) for m in modes if m != "grid")
+                           for c in cases)
     per = {m: [] for m in asg}
     cpu = {m: [] for m in asg}
     for _ in range(repeat):
@@ -110,8 +130,10 @@ def _compare(name, make, cases, repeat):
     for mode in asg:
         out[f"{mode}_ms_per_call"] = {"median": float(np.median(per[mode])), "min": float(np.min(per[mode])),
                                       "cpu_median": float(np.median(cpu[mode]))}
-    out["speedup_median"] = out["open3d_ms_per_call"]["median"] / out["grid_ms_per_call"]["median"]
-    out["speedup_min"] = out["open3d_ms_per_call"]["min"] / out["grid_ms_per_call"]["min"]
+    ref = "baseline" if "baseline" in asg else "open3d"
+    out["reference"] = ref
+    out["speedup_median"] = out[f"{ref}_ms_per_call"]["median"] / out["grid_ms_per_call"]["median"]
+    out["speedup_min"] = out[f"{ref}_ms_per_call"]["min"] / out["grid_ms_per_call"]["min"]
     g = asg["grid"]._grid
     if g is not None:
         nm = no = 0
@@ -121,12 +143,17 @@ def _compare(name, make, cases, repeat):
         n = sum(len(c[0]) for c in cases)
         out["grid_fraction_multi"] = nm / n
         out["grid_fraction_open3d"] = no / n
-    print(f"{name:10s} {out['median_points']:7.0f} pts  identical={out['identical']}  "
-          f"open3d {out['open3d_ms_per_call']['median']:6.2f} ms (min {out['open3d_ms_per_call']['min']:5.2f})  "
-          f"grid {out['grid_ms_per_call']['median']:6.2f} ms (min {out['grid_ms_per_call']['min']:5.2f})  "
-          f"speed-up x{out['speedup_median']:.2f} (min-based x{out['speedup_min']:.2f})  "
-          f"construct {out['construct_open3d_s']:.2f}/{out['construct_grid_s']:.2f} s")
+    cols = "  ".join(f"{m} {out[f'{m}_ms_per_call']['median']:6.3f} (min {out[f'{m}_ms_per_call']['min']:6.3f}, "
+                     f"built {out[f'construct_{m}_s']:.2f} s)" for m in modes)
+    print(f"{name:10s} {out['median_points']:6.0f} pts  identical={out['identical']}  ms/call: {cols}  "
+          f"speed-up vs {ref} x{out['speedup_median']:.2f} (min-based x{out['speedup_min']:.2f})")
     return out
+
+
+def _make(mode, model, dtm, cfg, noise, constraints):
+    if mode == "baseline":
+        return _BASELINE.PlaneAssigner(model, dtm, cfg, noise, constraints)
+    return PlaneAssigner(model, dtm, cfg, noise, constraints, nearest=mode)
 
 
 def main() -> None:
@@ -135,8 +162,13 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=5000, help="subsampled points per epoch (0: all)")
     ap.add_argument("--dataset", default=None, help="a dataset directory (e.g. simulated urban canyon)")
     ap.add_argument("--epochs", type=int, default=200)
+    ap.add_argument("--baseline", default=None,
+                    help="an older assignment.py to time against (its PlaneAssigner, open3d nearest facade)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    global _BASELINE
+    if args.baseline:
+        _BASELINE = _load_baseline(args.baseline)
     rng = np.random.default_rng(42)
     model, dtm, clutter = scene(rng)
     pose = Pose(np.array([0.0, 0.0, 8.0]), np.array([0.02, -0.03, 0.4]))
@@ -173,8 +205,8 @@ def main() -> None:
         pred = Pose(pose.t + rng.normal(0, sd_t, 3), pose.theta + rng.normal(0, np.radians(sd_r), 3))
         c = np.diag([max(sd_t, 0.02) ** 2] * 3 + [np.radians(max(sd_r, 0.05)) ** 2] * 3)
         cases.append((pts, pred, c))
-    res["courtyard"] = _compare("courtyard", lambda m: PlaneAssigner(model, dtm, AssignmentConfig(), noise,
-                                                                     nearest=m), cases, args.repeat)
+    res["courtyard"] = _compare("courtyard", lambda m: _make(m, model, dtm, AssignmentConfig(), noise, ()),
+                                cases, args.repeat)
     a = PlaneAssigner(model, dtm, AssignmentConfig(), noise)
     asg = a.assign(pts, pose, cov)
     res["courtyard"]["stats"] = a.last_stats.__dict__
@@ -194,8 +226,8 @@ def main() -> None:
             c = np.diag([0.03**2] * 3 + [np.radians(0.05) ** 2] * 3)
             cases.append((ep.points_b, pred, c))
         res["dataset"] = {"path": str(args.dataset), **_compare(
-            ds.name[:10], lambda m: PlaneAssigner(ds.model, ds.dtm, cfg.assignment, cfg.measurement,
-                                                  tuple(cfg.constraints.facades), nearest=m),
+            ds.name[:10], lambda m: _make(m, ds.model, ds.dtm, cfg.assignment, cfg.measurement,
+                                          tuple(cfg.constraints.facades)),
             cases, max(1, args.repeat // 4))}
     res["load_average"] = os.getloadavg()
     print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))

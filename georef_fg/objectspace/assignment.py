@@ -12,8 +12,10 @@ and over the assigned planes to name them):
    J_i = [I_3, dR/domega p_b, dR/dphi p_b, dR/dkappa p_b] (3x6), so
    sigma_i^2 = a_i^T Sigma_pose a_i + sigma_LS^2 (sigma_LS of the plane class, MeasurementNoise).
    Only the normal component matters: an error along the plane does not move a point off it.
-2. **Building model.** The nearest facade of every point (open3d RaycastingScene closest point on the
-   earcut mesh, `BuildingModel.closest_facade`), among walls, plus roofs if `use_roofs` (LoD-2 roofs are
+2. **Building model.** The nearest facade of every point (the closest point on the earcut mesh, as open3d's
+   RaycastingScene / `BuildingModel.closest_facade` finds it), among walls, plus roofs if `use_roofs`
+   (by default decided by `FacadeGrid` without a BVH query wherever the point could be kept, open3d only for
+   near-ties; `nearest="open3d"` queries open3d for every point -- same results, slower) (LoD-2 roofs are
    coarse: ridge heights and pitches are generalised more than wall positions, and a UAV sees roofs at
    grazing angles, so they are off by default). Accept if
        |s_i| <= min(gate_k_sigma * sigma_i + generalisation_allowance_m, max_gate_m)
@@ -28,7 +30,9 @@ and over the assigned planes to name them):
    respected) at least polygon_buffer_m (20 cm) from its boundary: near edges, corners, eaves and the wall
    foot the nearest-plane decision is ambiguous (adjacent facades, roof overhang, ground) and the model edge
    itself is generalised. Point-in-polygon uses the even-odd crossing rule in the plane's 2-D basis
-   (u horizontal along walls, v = n x u), over all (point, edge of its facade) pairs at once.
+   (u horizontal along walls, v = n x u), over all (point, edge of its facade) pairs at once; for convex
+   facades without holes (most walls) the grid path uses the equivalent test min_k (w_k.p - c_k) >= buffer
+   over the facade's inward edge half-planes (`PolygonIndex.inside_fast`).
 3. **DTM.** Points not taken by a facade go to their DTM cell (`DTM.cell_id`, a 1 m grid, each cell the
    least-squares plane of its four nodes, `DTM.cell_planes`) if
        |s_i| <= min(max(dtm_gate_m, gate_k_sigma * sigma_pose_i), max_gate_m)
@@ -71,7 +75,7 @@ from georef_fg.estimators.base import Assignment
 log = logging.getLogger(__name__)
 
 __all__ = ["PlaneAssigner", "AssignmentStats", "pose_normal_jacobian", "predicted_sigma",
-           "group_median", "robust_inliers", "PolygonIndex", "MAD_SCALE_FLOOR_M"]
+           "group_median", "robust_inliers", "PolygonIndex", "FacadeGrid", "MAD_SCALE_FLOOR_M"]
 
 #: Smallest robust scale (m) of the per-plane MAD test (see module docstring, step 4).
 MAD_SCALE_FLOOR_M = 0.01
@@ -420,7 +424,7 @@ class PolygonIndex:
 # nearest facade without a BVH query
 # --------------------------------------------------------------------------------------------------------------
 #: Cell size (m) of the FacadeGrid (enlarged so that the grid has at most _MAX_GRID_CELLS cells).
-GRID_CELL_M = 0.5
+GRID_CELL_M = 0.25
 _MAX_GRID_CELLS = 4_000_000
 
 
@@ -606,27 +610,27 @@ class FacadeGrid:
         keep = (mn >= self.buffer_m) & (a <= self.max_gate_m) & ~special
         e = np.maximum(-mn, 0.0)
         lb = np.sqrt(a * a + e * e)
-        n_pt = multi.size
-        best = np.full(n_pt, np.inf)
-        np.minimum.at(best, pt, np.where(keep, a, np.inf))
-        has = np.isfinite(best)
-        # the best keepable pair of each point (smallest |s|; ties are ambiguous anyway)
-        is_b = keep & (a == best[pt])
-        bpair = np.full(n_pt, -1, dtype=np.int64)
-        bpair[pt[is_b][::-1]] = np.flatnonzero(is_b)[::-1]        # first such pair per point
-        rivals = np.zeros(n_pt, dtype=np.int64)
-        np.add.at(rivals, pt, (lb <= best[pt] + self.ambiguity_m).astype(np.int64))
-        # a pair the point cannot keep but that is certainly nearer (projection inside: distance |s|) than
-        # its best keepable one: the point's nearest facade is not keepable, it is rejected
-        closer = np.full(n_pt, np.inf)
-        np.minimum.at(closer, pt, np.where(~keep & (mn >= 0.0), a, np.inf))
-        has &= ~(closer + self.ambiguity_m < best)
-        spec = np.zeros(n_pt, dtype=bool)
-        spec[pt[special]] = True
-        amb = (has & (rivals > 1)) | spec
+        # per point (pairs are grouped by point): the best keepable pair (smallest |s|), the pairs that may be
+        # as near (lower bound within the ambiguity margin), and a pair the point cannot keep but that is
+        # certainly nearer (projection inside: distance |s|) -- then its nearest facade is not keepable
+        n_p = pt.size
+        new = np.empty(n_p, dtype=bool)
+        new[0] = True
+        np.not_equal(pt[1:], pt[:-1], out=new[1:])
+        g0 = np.flatnonzero(new)
+        gid = np.cumsum(new) - 1
+        ka = np.where(keep, a, np.inf)
+        best = np.minimum.reduceat(ka, g0)
+        bp = best[gid]
+        rivals = np.add.reduceat(lb <= bp + self.ambiguity_m, g0, dtype=np.int64)
+        closer = np.minimum.reduceat(np.where(keep | (mn < 0.0), np.inf, a), g0)
+        has = np.isfinite(best) & ~(closer + self.ambiguity_m < best)
+        amb = (has & (rivals > 1)) | np.logical_or.reduceat(special, g0)
+        bidx = np.minimum.reduceat(np.where(ka == bp, np.arange(n_p), n_p), g0)
         ok = np.flatnonzero(has & ~amb)
-        fi[multi[ok]] = fac[bpair[ok]]
-        q = multi[np.flatnonzero(amb)]
+        gp = pt[g0]
+        fi[multi[gp[ok]]] = fac[bidx[ok]]
+        q = multi[gp[amb]]
         n_o3d = int(q.size)
         if n_o3d:
             fi[q] = self._open3d_nearest(np.take(points_w, q, axis=0))
@@ -659,6 +663,12 @@ class PlaneAssigner:
     model: BuildingModel (world frame); dtm: DTM or None; cfg: thresholds; noise: sigma_LS per class;
     constraint_facades: facade ids whose plane_kind is "constraint". Implements `estimators.base.Assigner`.
     `last_stats` holds the AssignmentStats of the most recent call.
+    nearest: "grid" (default, `FacadeGrid`) or "open3d" (the open3d query for every point, the reference the
+    tests compare with); both give the same assignment. The constructor does the heavy one-off work (open3d
+    import, the BVH scene, the grid, the DTM look-up) so that timed assign() calls do not pay for it. With the
+    grid, `last_stats.n_model_gate` counts only points within reach (max_gate_m) of a facade; the reference
+    also counts points far beyond a facade's edge that lie near its plane (they fail the polygon test either
+    way, so n_model_polygon and everything after it agree).
     """
 
     def __init__(self, model: Any, dtm: Any | None, cfg: AssignmentConfig, noise: MeasurementNoise,
@@ -721,46 +731,42 @@ class PlaneAssigner:
     # ---- DTM cells ---------------------------------------------------------------------------------------------
     def _dtm_index(self) -> tuple | None:
         """For a DTM on a project grid (nodes not the regular world grid): an affine world xy -> (col, row)
-        guess and the cell validity, for `_dtm_cell_id`; None for a regular world grid (DTM.cell_id is cheap)."""
+        map, its largest deviation at the nodes (cells) and the cell validity, for `_dtm_cell_id`; None for a
+        regular world grid (DTM.cell_id is cheap there)."""
         nodes = getattr(self.dtm, "nodes", None)
         if nodes is None:
             return None
         ny, nx = self.dtm.shape
-        XY = np.ascontiguousarray(np.asarray(nodes, dtype=float)[..., :2].reshape(-1, 2))
+        XY = np.asarray(nodes, dtype=float)[..., :2].reshape(-1, 2)
         rr, cc = np.divmod(np.arange(ny * nx), nx)
         ctr = XY.mean(axis=0)
         A = np.column_stack([XY - ctr, np.ones(len(XY))])
         M, *_ = np.linalg.lstsq(A, np.column_stack([cc, rr]).astype(float), rcond=None)
+        m0 = M[2] - ctr @ M[:2]
+        dev = float(np.abs(XY @ M[:2] + m0 - np.column_stack([cc, rr])).max())
         ok = np.isfinite(np.asarray(self.dtm.heights, dtype=float))
         valid = (ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]).ravel()
-        # orientation of the cells (+1: nodes (r,c) -> (r,c+1) -> (r+1,c+1) counter-clockwise in world xy)
-        e1, e2 = XY[1] - XY[0], XY[nx] - XY[0]
-        orient = 1.0 if e1[0] * e2[1] - e1[1] * e2[0] > 0 else -1.0
-        return ctr, M[:2], M[2], XY, nx, ny, valid, orient
+        return M[:2].copy(), m0, 2.0 * dev + 1e-9, nx, ny, valid, np.array([1, nx - 1], dtype=np.int64)
 
     def _dtm_cell_id(self, xy: FloatArray) -> np.ndarray:
-        """DTM.cell_id (N,2) -> (N,) int64: for a project grid, points at least 1 um inside the cell of an
-        affine guess (straight cell edges: four cross products) take it directly, the rest ask the DTM."""
+        """DTM.cell_id (N,2) -> (N,) int64. On a project grid the cell edges are straight and, mapped by the
+        affine fit, within `dev` (cells) of the integer lines: a point whose affine (col, row) is at least
+        dev from them lies in that cell (DTM.cell_id finds the same); the others ask the DTM."""
         q = self._dtm_quads
         if q is None:
             return np.asarray(self.dtm.cell_id(xy), dtype=np.int64)
-        ctr, M, m0, XY, nx, ny, valid, orient = q
-        f = (xy - ctr) @ M + m0
-        c = np.clip(np.floor(f[:, 0]).astype(np.int64), 0, nx - 2)
-        r = np.clip(np.floor(f[:, 1]).astype(np.int64), 0, ny - 2)
-        k = r * nx + c
-        p00, p10 = np.take(XY, k, axis=0), np.take(XY, k + 1, axis=0)
-        p11, p01 = np.take(XY, k + nx + 1, axis=0), np.take(XY, k + nx, axis=0)
-        inner = np.ones(len(xy), dtype=bool)
-        for a, b in ((p00, p10), (p10, p11), (p11, p01), (p01, p00)):
-            e = b - a
-            w = xy - a
-            cr = (e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]) * orient
-            inner &= cr >= 1e-6 * np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
-        cid = r * (nx - 1) + c
+        M, m0, dev, nx, ny, valid, stride = q
+        f = xy @ M
+        f += m0
+        fl = np.floor(f)
+        f -= fl
+        sure = ((f >= dev) & (f <= 1.0 - dev)).all(axis=1)
+        ci = fl.astype(np.int64)
+        sure &= (ci[:, 0] >= 0) & (ci[:, 0] <= nx - 2) & (ci[:, 1] >= 0) & (ci[:, 1] <= ny - 2)
+        cid = np.where(sure, ci @ stride, 0)
         out = np.where(valid[cid], cid, -1)
-        other = np.flatnonzero(~inner)
-        if other.size:
+        if not sure.all():
+            other = np.flatnonzero(~sure)
             out[other] = np.asarray(self.dtm.cell_id(np.take(xy, other, axis=0)), dtype=np.int64)
         return out
 
@@ -807,12 +813,16 @@ class PlaneAssigner:
             s = np.einsum("ij,ij->i", pw, n) - np.take(self._poly.d, f)
             sig, srot = _sigma_from_rotated(np.take(Q, cand, axis=0), n, C, E, noise.sigma_ls_model_m, mats)
             gate = np.minimum(cfg.gate_k_sigma * sig + cfg.generalisation_allowance_m, cfg.max_gate_m)
-            g = np.flatnonzero(np.abs(s) <= gate)
-            cand, f, s, srot, pw = cand[g], f[g], s[g], srot[g], np.take(pw, g, axis=0)
-            n_gate = int(cand.size)
             if self._grid is not None:
-                ins = np.flatnonzero(self._poly.inside_fast(pw, f, cfg.polygon_buffer_m))
+                # one selection: the half-plane test is cheap enough to run on all candidates
+                ok = np.abs(s) <= gate
+                n_gate = int(np.count_nonzero(ok))
+                ok &= self._poly.inside_fast(pw, f, cfg.polygon_buffer_m)
+                ins = np.flatnonzero(ok)
             else:
+                g = np.flatnonzero(np.abs(s) <= gate)
+                cand, f, s, srot, pw = cand[g], f[g], s[g], srot[g], np.take(pw, g, axis=0)
+                n_gate = int(cand.size)
                 ins = np.flatnonzero(self._poly.inside(pw, f, cfg.polygon_buffer_m))
             cand, f, s, srot = cand[ins], f[ins], s[ins], srot[ins]
             n_poly = int(cand.size)
