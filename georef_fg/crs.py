@@ -333,10 +333,18 @@ class LocalFrame:
 
     @staticmethod
     def from_dict(d: dict[str, Any], source: Any = None) -> "LocalFrame":
+        if not isinstance(d, dict):
+            raise CRSMismatchError("local frame must be a table with 'crs' and 'origin'", source)
         try:
             return LocalFrame(resolve_crs(d["crs"], source), np.asarray(d["origin"], dtype=float))
         except KeyError as exc:
             raise CRSMismatchError(f"local frame needs 'crs' and 'origin' (missing {exc})", source) from exc
+        except (TypeError, ValueError) as exc:  # origin not numeric / ragged
+            raise CRSMismatchError(f"local frame origin must be 3 finite numbers ({exc})", source) from None
+        except CRSMismatchError as exc:  # from LocalFrame.__post_init__, which knows no source
+            if exc.source is None and source is not None:
+                exc.source = str(source)
+            raise
 
 
 def make_local_frame(crs: str | int | pyproj.CRS, origin_xyz: ArrayLike) -> LocalFrame:

@@ -158,7 +158,7 @@ def test_dtm_cell_id_on_a_project_grid_matches_the_dtm(scene, rng):
     model, dtm = scene
     a = PlaneAssigner(model, dtm, AssignmentConfig(), MeasurementNoise())
     xy = rng.uniform([-15, -20], [60, 45], (20000, 2))
-    xy[:50] = dtm.nodes[10, 10:60:1, :2][:50] if dtm.nodes.shape[1] >= 60 else xy[:50]   # exactly on nodes
+    xy[:50] = dtm.nodes[10, 10:60, :2]                                 # exactly on nodes: cell edges
     np.testing.assert_array_equal(a._dtm_cell_id(xy), dtm.cell_id(xy))
 
 

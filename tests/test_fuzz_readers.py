@@ -267,15 +267,16 @@ BAD_NUMBERS = [b"nan", b"NaN", b"inf", b"-inf", b"Infinity", b"1e309", b"-1e309"
 
 
 @st.composite
-def _position(draw, n: int) -> int:
-    """A byte position, biased towards the head (magic numbers, headers, IFDs, VLRs)."""
-    if n <= 1:
-        return 0
-    return draw(st.one_of(st.integers(0, min(n - 1, 600)), st.integers(0, n - 1)))
+def _position(draw, n: int, lo: int = 0) -> int:
+    """A byte position >= lo, biased towards lo (magic numbers, headers, IFDs, VLRs)."""
+    if n - lo <= 1:
+        return max(min(lo, n - 1), 0)
+    return draw(st.one_of(st.integers(lo, min(n - 1, lo + 600)), st.integers(lo, n - 1)))
 
 
 @st.composite
-def mutate_bytes(draw, seed: bytes, text: bool, max_ops: int = 3) -> bytes:
+def mutate_bytes(draw, seed: bytes, text: bool, max_ops: int = 3, lo: int = 0) -> bytes:
+    """1..max_ops mutations; lo: first byte that may change (e.g. the start of a LAZ point stream)."""
     b = bytearray(seed)
     ops = ["truncate", "flip", "delete", "duplicate", "insert"]
     if text:
@@ -285,19 +286,19 @@ def mutate_bytes(draw, seed: bytes, text: bool, max_ops: int = 3) -> bytes:
         if n == 0:
             break
         if op == "truncate":
-            b = b[:draw(_position(n))]
+            b = b[:draw(_position(n, lo))]
         elif op == "flip":
             for _ in range(draw(st.integers(1, 4))):
-                b[draw(_position(n))] ^= draw(st.integers(1, 255))
+                b[draw(_position(n, lo))] ^= draw(st.integers(1, 255))
         elif op == "delete":
-            a = draw(_position(n))
+            a = draw(_position(n, lo))
             del b[a:a + draw(st.integers(1, 200))]
         elif op == "duplicate":
-            a = draw(_position(n))
+            a = draw(_position(n, lo))
             chunk = b[a:a + draw(st.integers(1, 400))]
             b[a:a] = chunk
         elif op == "insert":
-            a = draw(_position(n))
+            a = draw(_position(n, lo))
             b[a:a] = draw(st.binary(min_size=1, max_size=16))
         elif op == "number":
             spans = [m.span() for m in _NUM.finditer(bytes(b))]
@@ -791,7 +792,10 @@ def test_fuzz_xyz_text(xyz_seed, fuzz_dir, data):
 @fuzz_settings(50)
 @given(data=st.data())
 def test_fuzz_laz(laz_crop, fuzz_dir, native, data):
-    p = _write(fuzz_dir / "crop.laz", data.draw(mutate_bytes(laz_crop, text=False)))
+    lo = 0
+    if data.draw(st.booleans()):  # only the compressed point stream (+ chunk table): lazrs' decoder
+        lo = int.from_bytes(laz_crop[96:100], "little") + 8
+    p = _write(fuzz_dir / "crop.laz", data.draw(mutate_bytes(laz_crop, text=False, lo=lo)))
     native.call("georef_fg.io.scans:read_scan", p, require_gps_time=data.draw(st.booleans()), check="_check_scan")
     native.call("test_fuzz_readers:count_chunks", p)
     native.call("georef_fg.io.scans:describe_scan", p, check="_check_finite_json_scan")
@@ -823,3 +827,40 @@ def test_fuzz_tum(trajectory_seeds, fuzz_dir, data):
 
     p = _write(fuzz_dir / "traj.tum", data.draw(mutate_bytes(trajectory_seeds["tum"], text=True)))
     _check_trajectory(read_or_reject(read_tum, p))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# CRS names and frame dicts (H2 crs.py): what the readers pass on from srsName / referenceSystem / toml
+# ---------------------------------------------------------------------------------------------------------
+CRS_SEEDS = ["urn:adv:crs:ETRS89_UTM32*DE_DHHN2016_NH*GCG2016", "urn:adv:crs:ETRS89_UTM32*DE_DHHN92_NH",
+             "urn:ogc:def:crs,crs:EPSG::25832,crs:EPSG::7837", "urn:ogc:def:crs:EPSG::32632", "EPSG:25832+7837",
+             "EPSG:3794", "https://www.opengis.net/def/crs/EPSG/0/2056", "EPSG:28992+5709", "LOCAL", "25832"]
+
+
+@fuzz_settings(30)  # pyproj's name lookup takes ~0.1 s per unknown name
+@given(data=st.data())
+def test_fuzz_crs_names(data):
+    from georef_fg.crs import resolve_crs
+
+    seed = data.draw(st.sampled_from(CRS_SEEDS)).encode()
+    name = data.draw(st.one_of(mutate_bytes(seed, text=True), st.binary(max_size=40))).decode("utf-8", "replace")
+    read_or_reject(resolve_crs, name, source="srsName")
+
+
+@fuzz_settings(60)
+@given(data=st.data())
+def test_fuzz_frame_dict(data):
+    from georef_fg.crs import LocalFrame
+
+    d: dict[str, Any] = {"crs": "EPSG:25832+7837", "origin": [364560.0, 5621380.0, 55.0]}
+    for key in data.draw(st.lists(st.sampled_from(["crs", "origin", "origin_item", "drop"]), min_size=1,
+                                  max_size=2)):
+        if key == "drop":
+            d.pop(data.draw(st.sampled_from(["crs", "origin"])), None)
+        elif key == "origin_item" and isinstance(d.get("origin"), list) and d["origin"]:
+            d["origin"][data.draw(st.integers(0, len(d["origin"]) - 1))] = data.draw(st.sampled_from(BAD_VALUES))
+        else:
+            d[key.split("_")[0]] = copy.deepcopy(data.draw(st.sampled_from(BAD_VALUES + CRS_SEEDS)))
+    frame = read_or_reject(LocalFrame.from_dict, d, source="dataset.toml")
+    if frame is not None:
+        assert np.all(np.isfinite(frame.origin))

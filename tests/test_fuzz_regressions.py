@@ -79,6 +79,19 @@ def test_infinite_height(data_dir, tmp_path, kind):
 
 
 # ---------------------------------------------------------------------------------------------------------
+# fixed in crs.py (H2)
+# ---------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("origin", [[1.0, "x", 2.0], [1.0, {}, 2.0], [[1.0], 2.0, 3.0], float("nan")])
+def test_frame_from_dict_bad_origin(origin):
+    from georef_fg.crs import LocalFrame
+    from georef_fg.errors import CRSMismatchError
+
+    with pytest.raises(CRSMismatchError) as e:  # was ValueError / TypeError / an error without source
+        LocalFrame.from_dict({"crs": "EPSG:25832", "origin": origin}, source="dataset.toml")
+    assert e.value.source == "dataset.toml"
+
+
+# ---------------------------------------------------------------------------------------------------------
 # fixed in io/scans.py (H2)
 # ---------------------------------------------------------------------------------------------------------
 def _autzen(data_dir: Path) -> bytearray:

@@ -82,6 +82,8 @@ MAD_SCALE_FLOOR_M = 0.01
 _MAD_TO_SIGMA = 1.4826
 # DTMs up to this many cells get a cell-plane cache (32 bytes per cell: 128 MB at the limit).
 _MAX_CACHED_CELLS = 4_000_000
+# ... and DTMs up to this many cells get all of them computed in the constructor.
+_PREFILL_CELLS = 250_000
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -424,7 +426,7 @@ class PolygonIndex:
 # nearest facade without a BVH query
 # --------------------------------------------------------------------------------------------------------------
 #: Cell size (m) of the FacadeGrid (enlarged so that the grid has at most _MAX_GRID_CELLS cells).
-GRID_CELL_M = 0.25
+GRID_CELL_M = 0.5
 _MAX_GRID_CELLS = 4_000_000
 
 
@@ -439,11 +441,15 @@ class FacadeGrid:
     within R (+ half the cell diagonal) of it:
       * none: the point can keep no facade (facade_idx -1);
       * one: it is the nearest facade whenever the point can keep it (facade_idx = that one);
-      * several: distances of the point to each candidate's polygon in its plane, sqrt(s^2 + e^2) (e: in-plane
-        distance to the polygon, 0 inside; equal to the mesh distance within r_f), give the nearest; where a
-        second candidate is within 2 r_max + 2 tol of it and one of the near ones contains the projection
-        (corners, coincident party walls), open3d decides, exactly as the reference path does.
-    Facades whose triangulation does not cover their polygon (earcut fell back to a fan) always go to open3d.
+      * several: per (point, candidate) pair the signed plane distance s and m = min_k (w_k.p - c_k) over the
+        convex polygon's inward edge half-planes. A pair is keepable if |s| <= max_gate_m and m >= buffer;
+        its distance is then |s| exactly, and sqrt(s^2 + max(0, -m)^2) is a lower bound for any pair (the
+        planar distance is within r_f of the mesh distance). The point gets its best keepable facade if no
+        other candidate's lower bound is within the ambiguity margin 2 r_max + 2 tol; it is rejected (-1) if it
+        has no keepable candidate or a non-keepable one with its projection inside (distance |s|) that is
+        certainly nearer; otherwise (near-ties: T-junctions, coincident party walls) open3d decides.
+    Non-convex facades, facades with holes and those whose triangulation does not cover their polygon (earcut
+    fell back to a fan) mark their cells "several" and send the points near them to open3d.
     Results are those of the open3d query for every point the assigner can keep (tests compare both paths).
     """
 
@@ -539,9 +545,9 @@ class FacadeGrid:
         cells, fac = cells[o], fac[o]
         n_cells = self.nx * self.ny
         cnt = np.bincount(cells, minlength=n_cells)
-        self.start = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+        self.start = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int32)   # int32: 4 bytes per cell
         self.cell_facades = fac
-        single = np.full(n_cells, -1, dtype=np.int64)
+        single = np.full(n_cells, -1, dtype=np.int32)
         one = cnt == 1
         single[one] = fac[self.start[:-1][one]]
         single[cnt > 1] = -2
@@ -705,6 +711,9 @@ class PlaneAssigner:
             if nearest == "grid":
                 self._grid = FacadeGrid(model, self._poly, self._kinds, cfg.max_gate_m, cfg.polygon_buffer_m)
         self._dtm_quads = self._dtm_index() if self.dtm is not None else None
+        n_cells = int(getattr(self.dtm, "n_cells", 0)) if self.dtm is not None else 0
+        if 0 < n_cells <= _PREFILL_CELLS:        # warm-up: all cell planes now (~0.1 s), not in the first epochs
+            self._cell_planes(np.arange(n_cells))
 
     @classmethod
     def from_config(cls, model: Any, dtm: Any | None, config: Any) -> "PlaneAssigner":
