@@ -226,3 +226,14 @@ def test_yaw_rotation_of_scene_and_pose_keeps_the_eigenvalues(rng):
     T = np.eye(6)
     T[:3, :3] = rot_z(a)
     np.testing.assert_allclose(r2.information, T @ r1.information @ T.T, rtol=1e-9, atol=1e-6)
+
+
+def test_huge_information_does_not_hide_a_constrained_direction():
+    # sigma 0.1 m on north (eigenvalue 100 in units of 1 m) next to 1e12 on the other axes (1e6 points at
+    # 1 mm): constrained; "unobserved" (round-off zero) is only below 1e-14 of the largest eigenvalue
+    N = np.diag([1e12, 100.0, 1e12, 1e12 / np.deg2rad(1.0) ** 2, 1e12, 1e12])
+    r = analyse_information(N)
+    assert r.axes == ()
+    N[1, 1] = 0.25  # sigma 2 m: weak, with its finite sigma reported
+    r = analyse_information(N)
+    assert r.axes == ("north",) and r.weak[0].sigma == pytest.approx(2.0)

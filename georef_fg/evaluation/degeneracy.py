@@ -116,7 +116,7 @@ class RunDegeneracy:
                 f"(epochs per axis: {', '.join(parts)})")
 
 
-_NULL_RTOL = 1e-10
+_NULL_RTOL = 1e-14  # relative to the largest eigenvalue: round-off of A^T A and eigh is ~1e-15
 
 
 def _axis_aligned_basis(W: FloatArray) -> FloatArray:
@@ -177,7 +177,7 @@ def analyse_information(N: ArrayLike, cfg: DegeneracyConfig | None = None, n_row
     lam, V = np.linalg.eigh(Ns)
     # unobserved (numerically zero) cluster: eigenvalues are 0 up to round-off, and its eigenvectors are an
     # arbitrary basis of the null space -> replace it by the basis closest to the coordinate axes
-    null = lam <= _NULL_RTOL * max(float(lam[-1]), 1.0)
+    null = (lam <= _NULL_RTOL * max(float(lam[-1]), 1.0)) & (lam < 1.0)  # never re-labels a constrained one
     if null.sum() > 1:
         V[:, null] = _axis_aligned_basis(V[:, null])
     lam = np.where(null, 0.0, lam)
