@@ -7,7 +7,7 @@ from typing import Any
 
 from georef_fg.errors import DataError
 
-_MODEL_SUFFIXES = (".gml", ".xml", ".citygml", ".json")
+_MODEL_SUFFIXES = (".gml", ".xml", ".citygml", ".json", ".jsonl")
 _DTM_SUFFIXES = (".tif", ".tiff", ".xyz", ".xyz.gz", ".txt", ".asc")
 _SCAN_SUFFIXES = (".las", ".laz", ".ply")
 

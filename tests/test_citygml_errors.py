@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pyproj
 import pytest
 
@@ -265,3 +266,56 @@ def test_cityjson_malformed_semantics(tmp_path):
     d["CityObjects"]["B1"]["geometry"][0]["semantics"]["values"] = [[0, 1, 7, 2, 2, 2]]
     p = write(tmp_path, "sem2.city.json", json.dumps(d))
     assert_one_line_error(run_cli(p), p, "semantics index 7 out of range")
+
+
+# ---- absurd coordinates (fuzzing found them in CityJSON; the CityGML reader had the same gap) -----------------
+@pytest.mark.parametrize("ring, words", [
+    # a finite but absurd value: was accepted (the polygon dropped as non-planar, or the frame moved to 5e307)
+    ("0 0 4 10 0 4 10 6 1e308 0 6 4 0 0 4", ("polygon r1 of building B1", "implausible coordinate z")),
+    ("0 0 4 1e308 0 4 10 6 4 0 6 4 0 0 4", ("polygon r1", "implausible coordinate x")),
+    ("0 0 4 10 0 4 10 -1.7e308 4 0 6 4 0 0 4", ("polygon r1", "implausible coordinate y")),
+    # |z| < 1e8 but 5e7 m above the rest of the model: a corrupt far-off vertex
+    ("0 0 4 10 0 4 10 6 5e7 0 6 4 0 0 4", ("spans", "far-off vertex z", "polygon r1")),
+])
+def test_absurd_coordinates(tmp_path, ring, words):
+    p = write(tmp_path, "far.gml", citygml_text(rings=dict(_RINGS, r1=ring)))
+    assert_one_line_error(run_cli(p), p, *words)
+    with pytest.raises(ModelFileError) as e:
+        read_building_model(p)
+    assert e.value.source == str(p)
+
+
+def test_absurd_coordinate_in_hole_and_pos(tmp_path):
+    """The check covers interior rings and gml:pos lists, not only the exterior posList."""
+    text = citygml_text().replace(
+        '</gml:LinearRing></gml:exterior></gml:Polygon>',
+        '</gml:LinearRing></gml:exterior><gml:interior><gml:LinearRing><gml:pos>2 0 1</gml:pos>'
+        '<gml:pos>3 0 1</gml:pos><gml:pos>3 0 -3e9</gml:pos><gml:pos>2 0 1</gml:pos></gml:LinearRing>'
+        '</gml:interior></gml:Polygon>', 1)
+    p = write(tmp_path, "hole.gml", text)
+    assert_one_line_error(run_cli(p), p, "polygon w1", "implausible coordinate z = -3e+09")
+
+
+def test_default_frame_rejects_bad_bbox():
+    """default_frame (shared by both readers): no OverflowError/inf origin for huge or non-finite bboxes."""
+    from georef_fg.io.citygml import default_frame
+
+    for lo, hi in [([-1.7e308] * 3, [1.7e308] * 3), ([0, 0, np.nan], [1, 1, 1]), ([0, 0, 0], [np.inf, 1, 1])]:
+        with pytest.raises(ModelFileError) as e:
+            default_frame("EPSG:25832", np.array(lo), np.array(hi), source="m.gml")
+        assert e.value.source == "m.gml"
+    f = default_frame("EPSG:25832", np.array([327000.2, 5727000.0, 20.4]), np.array([327010.0, 5727006.0, 24.0]))
+    np.testing.assert_allclose(f.origin, [327005.0, 5727003.0, 20.0])
+
+
+def test_frame_far_from_model(tmp_path):
+    """A given frame more than 1e7 m from the model (wrong frame) is an error, not 10 000 km local coordinates."""
+    from georef_fg.crs import make_local_frame
+
+    p = write(tmp_path, "ok.gml", citygml_text())
+    near = make_local_frame("EPSG:25832+7837", [327000.0, 5727000.0, 0.0])
+    assert len(read_building_model(p, frame=near).facades) == 6
+    far = make_local_frame("EPSG:25832+7837", [327000.0, 5727000.0, 2.0e7])
+    with pytest.raises(ModelFileError, match="from the frame origin") as e:
+        read_building_model(p, frame=far)
+    assert e.value.source == str(p)

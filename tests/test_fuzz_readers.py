@@ -108,19 +108,7 @@ def read_or_reject(fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
 #: GEOREF_FG_FUZZ_STRICT=1 tolerates nothing.
 #: id -> (exception type name, file of the innermost georef_fg frame, function of that frame)
 #: or (for a wrong result) -> ("BadResult", tag of the BadResult, "")
-KNOWN_BUGS: dict[str, tuple[str, str, str]] = {
-    # H1 io/cityjson.py: one vertex coordinate of 1e308 (finite) is accepted; the default frame's origin
-    # goes to 5e304 and every facade lies 12 700 km below it; describe gives bounds inf, areas 1e7 m^2
-    "cityjson-far-vertex": ("BadResult", "cityjson-far-coordinates", ""),
-    "cityjson-far-vertex-describe": ("BadResult", "describe-cityjson-nonfinite-output", ""),
-    # H1 io/cityjson.py read_cityjson: a CityObject "type" that is a list (TypeError: unhashable) or
-    # "parents" that is a number (TypeError: not subscriptable) or a non-empty object (KeyError: 0)
-    "cityjson-object-type-or-parents-type": ("TypeError", "georef_fg/io/cityjson.py", "read_cityjson"),
-    "cityjson-parents-object": ("KeyError", "georef_fg/io/cityjson.py", "read_cityjson"),
-    # H1 io/citygml.py default_frame (used by read_cityjson): "transform": {"translate": 1e308} gives
-    # finite vertices whose bbox centre overflows: OverflowError: cannot convert float infinity to integer
-    "cityjson-frame-overflow": ("OverflowError", "georef_fg/io/citygml.py", "default_frame"),
-}
+KNOWN_BUGS: dict[str, tuple[str, str, str]] = {}
 STRICT = os.environ.get("GEOREF_FG_FUZZ_STRICT") == "1"
 
 

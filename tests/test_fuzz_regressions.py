@@ -1,7 +1,7 @@
 """Minimal reproducers of the reader bugs the fuzzing found (tests/test_fuzz_readers.py, tests/test_fuzz_dataset.py).
 
-Fixed ones are plain regression tests. Bugs in files whose owner is still working are `xfail(strict=True)`:
-once fixed they XPASS and fail, then remove the mark and the entry in test_fuzz_readers.KNOWN_BUGS.
+Fixed ones are plain regression tests. A newly found bug may be registered as `xfail(strict=True)` plus an entry in
+test_fuzz_readers.KNOWN_BUGS until it is fixed; there are none open now.
 """
 from __future__ import annotations
 
@@ -136,11 +136,8 @@ def test_las_header_checks_accept_the_real_file(data_dir):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# open: io/cityjson.py (H1)
+# io/cityjson.py: fixed (were strict xfails until the reader validated types and coordinate ranges)
 # ---------------------------------------------------------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason="H1 io/cityjson.py: a finite but absurd vertex (1e308 x scale) is accepted; "
-                   "the default frame goes to y = 5e304 and the facades 12 700 km below it (silently wrong); "
-                   "describe_building_model gives bounds inf (KNOWN_BUGS cityjson-far-vertex*)")
 def test_cityjson_far_vertex(data_dir, tmp_path):
     from georef_fg.io.cityjson import read_cityjson
     from georef_fg.io.model_stats import describe_building_model
@@ -177,8 +174,6 @@ def _mutate_translate(doc: dict) -> None:
     doc["transform"]["translate"] = 1e308
 
 
-@pytest.mark.xfail(strict=True, reason="H1 io/cityjson.py read_cityjson / io/citygml.py default_frame: "
-                   "TypeError, KeyError or OverflowError instead of ModelFileError (KNOWN_BUGS cityjson-*)")
 @pytest.mark.parametrize("mutate", [_mutate_object_type, _mutate_parents(-1), _mutate_parents({"type": "Building"}),
                                     _mutate_translate],
                          ids=["type-list", "parents-int", "parents-object", "translate-1e308"])

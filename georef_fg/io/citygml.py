@@ -11,7 +11,9 @@ Reading (`read_citygml`):
   geometry, only checked: a reference whose target does not exist in the file is an error. A polygon defined
   outside the semantic surfaces takes the kind of a semantic surface that references it; an inline polygon
   outside the semantic surfaces that repeats a semantic polygon vertex for vertex is dropped (no double count);
-- polygons with fewer than three distinct vertices, NaN/inf coordinates, a duplicate gml:id, a broken xlink,
+- polygons with fewer than three distinct vertices, NaN/inf coordinates, implausibly large coordinates
+  (|coordinate| > MAX_ABS_COORD_M, or a model bbox wider than MAX_EXTENT_M: a corrupt far-off vertex), a
+  duplicate gml:id, a broken xlink,
   empty or truncated XML, a non-CityGML file, or no srsName without `crs=` raise ModelFileError (or
   CRSMismatchError for an unknown CRS name) naming the file; polygons far from planar are skipped with one
   warning giving their count.
@@ -34,7 +36,8 @@ from georef_fg.objectspace.building import (BuildingModel, DegeneratePolygonErro
 
 log = logging.getLogger(__name__)
 
-__all__ = ["read_citygml", "write_citygml", "scan_citygml", "SEMANTIC_KINDS", "DEFAULT_PLANARITY_TOL_M"]
+__all__ = ["read_citygml", "write_citygml", "scan_citygml", "SEMANTIC_KINDS", "DEFAULT_PLANARITY_TOL_M",
+           "MAX_ABS_COORD_M", "MAX_EXTENT_M", "check_plausible_coordinates"]
 
 XLINK_HREF = "{http://www.w3.org/1999/xlink}href"
 GML_NS = "http://www.opengis.net/gml"
@@ -46,6 +49,12 @@ SEMANTIC_KINDS = {
 }
 #: Polygons whose vertices deviate more than this from their least-squares plane are skipped (with a warning).
 DEFAULT_PLANARITY_TOL_M = 0.5
+#: Project-CRS coordinates (m, or degrees) beyond this magnitude are rejected as corrupt: the largest real
+#: ones (UTM northings with a zone prefix, geocentric) are < 4e7.
+MAX_ABS_COORD_M = 1.0e8
+#: A model whose bounding box (project CRS) or whose distance from the frame origin exceeds this in any axis
+#: has a corrupt far-off vertex (more than the size of the Earth); rejected.
+MAX_EXTENT_M = 1.0e7
 
 _POLYGON_TAGS = {"Polygon", "Triangle", "Rectangle", "PolygonPatch"}
 _SKIP_SUBTREES = {"interiorRoom", "interiorFurniture", "interiorBuildingInstallation", "appearance",
@@ -134,7 +143,19 @@ def _coords(el: Any, dim: int, state: _State, where: str) -> np.ndarray:
     a = a.reshape(-1, 3)
     if not np.all(np.isfinite(a)):
         raise ModelFileError(f"{where}: NaN or infinite coordinates", state.path)
+    check_plausible_coordinates(a, state.path, where)
     return a
+
+
+def check_plausible_coordinates(a: np.ndarray, path: Path | str, where: str) -> None:
+    """ModelFileError if a finite coordinate of `a` (N,3) exceeds MAX_ABS_COORD_M in magnitude."""
+    if a.size == 0:
+        return
+    m = np.abs(a)
+    if m.max() > MAX_ABS_COORD_M:
+        i, j = np.unravel_index(int(np.argmax(m)), a.shape)
+        raise ModelFileError(f"{where}: implausible coordinate {'xyz'[j]} = {a[i, j]:.6g} (|coordinate| > "
+                             f"{MAX_ABS_COORD_M:.0e}; corrupt value?)", path)
 
 
 def _int_attr(v: str, state: _State, where: str) -> int:
@@ -412,12 +433,49 @@ def resolve_file_crs(srs_names: set[str], crs: Any, path: Path, what: str = "no 
     return file_crs
 
 
-def default_frame(crs: Any, xyz_min: np.ndarray, xyz_max: np.ndarray) -> Any:
-    """LocalFrame at the bbox centre (x, y rounded to 1 m), z = minimum height rounded to 1 m."""
+def default_frame(crs: Any, xyz_min: np.ndarray, xyz_max: np.ndarray, source: Path | str | None = None) -> Any:
+    """LocalFrame at the bbox centre (x, y rounded to 1 m), z = minimum height rounded to 1 m.
+
+    ModelFileError (naming `source`) for a non-finite or implausibly large bbox (see MAX_ABS_COORD_M).
+    """
     from georef_fg.crs import make_local_frame
 
-    c = 0.5 * (np.asarray(xyz_min) + np.asarray(xyz_max))
-    return make_local_frame(crs, [round(float(c[0])), round(float(c[1])), round(float(xyz_min[2]))])
+    lo = np.asarray(xyz_min, dtype=float).reshape(3)
+    hi = np.asarray(xyz_max, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ModelFileError(f"cannot place the default frame: non-finite bounding box {lo} .. {hi}", source)
+    if max(np.abs(lo).max(), np.abs(hi).max()) > MAX_ABS_COORD_M:
+        raise ModelFileError(f"cannot place the default frame: implausible bounding box {lo} .. {hi} "
+                             f"(|coordinate| > {MAX_ABS_COORD_M:.0e})", source)
+    c = 0.5 * lo + 0.5 * hi  # no overflow for any finite lo, hi
+    return make_local_frame(crs, [round(float(c[0])), round(float(c[1])), round(float(lo[2]))])
+
+
+def _check_extent(polys: list[Any], lo: np.ndarray, hi: np.ndarray, path: Path) -> None:
+    """ModelFileError for implausible coordinates (any ring) or a bbox wider than MAX_EXTENT_M, naming a
+    polygon holding the outlying vertex."""
+    # the readers check each ring already; a vectorised backstop for every caller (holes included)
+    rings = [np.asarray(r, dtype=float).reshape(-1, 3) for p in polys for r in (p.exterior, *p.holes)]
+    allr = np.vstack(rings)
+    if not np.all(np.isfinite(allr)) or np.abs(allr).max() > MAX_ABS_COORD_M:
+        for p in polys:
+            where = f"polygon {p.id or '(no id)'} of {p.owner}"
+            for r in (p.exterior, *p.holes):
+                a = np.asarray(r, dtype=float).reshape(-1, 3)
+                if not np.all(np.isfinite(a)):
+                    raise ModelFileError(f"{where}: NaN or infinite coordinates", path)
+                check_plausible_coordinates(a, path, where)
+    with np.errstate(over="ignore"):
+        ext = hi - lo
+    if np.all(ext <= MAX_EXTENT_M):
+        return
+    j = int(np.argmax(ext))
+    med = float(np.median(np.concatenate([p.exterior[:, j] for p in polys])))
+    worst = max(polys, key=lambda p: float(np.abs(p.exterior[:, j] - med).max()))
+    v = worst.exterior[int(np.argmax(np.abs(worst.exterior[:, j] - med))), j]
+    raise ModelFileError(f"the model spans {ext[j]:.3g} in {'xyz'[j]} (more than {MAX_EXTENT_M:.0e}): "
+                         f"far-off vertex {'xyz'[j]} = {v:.6g} in polygon {worst.id or '(no id)'} of "
+                         f"{worst.owner}", path)
 
 
 def model_from_raw(polys: list[Any], *, path: Path, crs: Any, frame: Any, fmt: str, version: str,
@@ -433,13 +491,14 @@ def model_from_raw(polys: list[Any], *, path: Path, crs: Any, frame: Any, fmt: s
     if polys:
         allp = np.vstack([p.exterior for p in polys])
         lo, hi = allp.min(axis=0), allp.max(axis=0)
+        _check_extent(polys, lo, hi, path)
     else:
         lo = hi = np.full(3, np.nan)
     if frame is None:
         if not polys:
             frame = None
         else:
-            frame = default_frame(crs, lo, hi)
+            frame = default_frame(crs, lo, hi, source=path)
     else:
         check_same_crs(crs, frame.crs, path, "frame")
     # one vectorised conversion of all vertices
@@ -457,6 +516,10 @@ def model_from_raw(polys: list[Any], *, path: Path, crs: Any, frame: Any, fmt: s
             raise CRSMismatchError(f"cannot convert coordinates to the local frame ({exc})", path) from None
         if not np.all(np.isfinite(local)):
             raise ModelFileError("coordinates outside the CRS's area (conversion gave NaN/inf)", path)
+        far = float(np.abs(local).max()) if len(local) else 0.0
+        if far > MAX_EXTENT_M:
+            raise ModelFileError(f"coordinates up to {far:.3g} m from the frame origin {frame.origin.tolist()} "
+                                 f"(more than {MAX_EXTENT_M:.0e} m: wrong frame or corrupt vertex)", path)
         splits = np.split(local, np.cumsum(sizes)[:-1])
     else:
         splits = []

@@ -9,7 +9,10 @@
 - LoD choice per object: the highest LoD <= 2.x by default, or `lod=` ("2.2", 2, "1.3"; an integer picks the
   highest sub-LoD of that major LoD);
 - CRS from metadata.referenceSystem (OGC URL or URN) or `crs=`; none -> ModelFileError;
-- a vertex index out of range, NaN/inf vertices, a non-CityJSON file -> ModelFileError naming the file.
+- a vertex index out of range, NaN/inf vertices, implausibly large vertices after the transform
+  (|coordinate| > 1e8, or a bbox wider than 1e7: see io/citygml.MAX_ABS_COORD_M / MAX_EXTENT_M), members of
+  the wrong JSON type (`transform`, `vertices`, a CityObject's `type`, `parents`, `geometry`, ...), a
+  non-CityJSON file -> ModelFileError naming the file and the member.
 """
 from __future__ import annotations
 
@@ -23,7 +26,8 @@ from typing import Any
 import numpy as np
 
 from georef_fg.errors import ModelFileError
-from georef_fg.io.citygml import DEFAULT_PLANARITY_TOL_M, model_from_raw, resolve_file_crs
+from georef_fg.io.citygml import (DEFAULT_PLANARITY_TOL_M, MAX_EXTENT_M, check_plausible_coordinates,
+                                  model_from_raw, resolve_file_crs)
 from georef_fg.objectspace.building import BuildingModel
 
 log = logging.getLogger(__name__)
@@ -90,15 +94,24 @@ def _merge_seq(objs: list[dict], path: Path) -> dict:
     head = dict(objs[0])
     verts: list[list] = []
     cos: dict = {}
-    for feat in objs[1:]:
-        if feat.get("type") != "CityJSONFeature":
-            raise ModelFileError(f"CityJSONSeq line of type {feat.get('type')!r}", path)
+    for line, feat in enumerate(objs[1:], start=2):
+        t = feat.get("type") if isinstance(feat, dict) else type(feat).__name__
+        if t != "CityJSONFeature":
+            raise ModelFileError(f"CityJSONSeq line {line} of type {t!r}", path)
         off = len(verts)
         fv = feat.get("vertices", [])
+        fcos = feat.get("CityObjects", {})
+        if not isinstance(fv, list):
+            raise ModelFileError(f"CityJSONSeq line {line}: 'vertices' must be an array", path)
+        if not isinstance(fcos, dict):
+            raise ModelFileError(f"CityJSONSeq line {line}: 'CityObjects' must be an object", path)
         verts.extend(fv)
-        for oid, o in feat.get("CityObjects", {}).items():
+        for oid, o in fcos.items():
+            if not isinstance(o, dict):
+                raise ModelFileError(f"CityObject {oid!r} is not a JSON object", path)
+            geoms = _geometry_list(oid, o, path)
             o = dict(o)
-            o["geometry"] = [dict(g, boundaries=_shift(g.get("boundaries", []), off)) for g in o.get("geometry", [])]
+            o["geometry"] = [dict(g, boundaries=_shift(g.get("boundaries", []), off)) for g in geoms]
             cos[oid] = o
     head["CityObjects"] = cos
     head["vertices"] = verts
@@ -108,7 +121,88 @@ def _merge_seq(objs: list[dict], path: Path) -> dict:
 def _shift(b: Any, off: int) -> Any:
     if isinstance(b, list):
         return [_shift(x, off) for x in b]
-    return b + off if isinstance(b, int) else b
+    return b + off if isinstance(b, int) and not isinstance(b, bool) else b
+
+
+def _short(v: Any, n: int = 60) -> str:
+    r = repr(v)
+    return r if len(r) <= n else r[:n - 3] + "..."
+
+
+def _geometry_list(oid: str, o: dict, path: Path) -> list[dict]:
+    """A CityObject's `geometry` member: absent/null -> [], else a list of JSON objects."""
+    geoms = o.get("geometry")
+    if geoms is None:
+        return []
+    if not isinstance(geoms, list) or not all(isinstance(g, dict) for g in geoms):
+        raise ModelFileError(f"CityObject {oid!r}: 'geometry' must be an array of geometry objects "
+                             f"(got {_short(geoms)})", path)
+    return geoms
+
+
+def _number_triple(v: Any) -> bool:
+    return (isinstance(v, list) and len(v) == 3
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v))
+
+
+def _finite(x: float | int) -> bool:
+    try:
+        return bool(np.isfinite(float(x)))
+    except OverflowError:  # an integer beyond the float range
+        return False
+
+
+def _vertices(doc: dict, path: Path) -> np.ndarray:
+    """The `vertices` member -> (N,3) float project CRS (transform applied), checked finite and plausible."""
+    raw = doc.get("vertices", [])
+    if not isinstance(raw, list):
+        raise ModelFileError(f"'vertices' must be an array of [x, y, z] (got {type(raw).__name__})", path)
+    if not raw:
+        return np.zeros((0, 3))
+    try:
+        A = np.asarray(raw)
+    except (ValueError, TypeError):  # ragged
+        A = np.zeros((0,))
+    if A.ndim != 2 or A.shape[1] != 3 or A.dtype.kind not in "iuf":
+        bad = next((i for i, v in enumerate(raw) if not _number_triple(v)), None)
+        if bad is not None:
+            what = f"vertex {bad} is {_short(raw[bad])}"
+        else:  # all triples of numbers, yet no numeric array: an integer beyond 64 bits
+            big = next(i for i, v in enumerate(raw) if any(isinstance(x, int) and abs(x) >= 2**63 for x in v))
+            what = f"vertex {big} is {_short(raw[big])}: integer too large"
+        raise ModelFileError(f"bad 'vertices' array: each vertex must be [x, y, z] numbers ({what})", path)
+    V = A.astype(float)
+    tr = doc.get("transform")
+    if tr is not None:
+        if not isinstance(tr, dict):
+            raise ModelFileError(f"'transform' must be an object with 'scale' and 'translate' (got "
+                                 f"{_short(tr)})", path)
+        st = []
+        for key in ("scale", "translate"):
+            v = tr.get(key)
+            if not _number_triple(v) or not all(_finite(x) for x in v):
+                raise ModelFileError(f"'transform.{key}' must be an array of 3 finite numbers (got {_short(v)})",
+                                     path)
+            st.append(np.asarray(v, dtype=float))
+        if np.any(st[0] == 0):
+            raise ModelFileError(f"'transform.scale' {st[0].tolist()} has a zero component", path)
+        with np.errstate(over="ignore", invalid="ignore"):
+            V = V * st[0] + st[1]
+    if not np.all(np.isfinite(V)):
+        i = int(np.argmax(~np.all(np.isfinite(V), axis=1)))
+        raise ModelFileError(f"NaN or infinite vertex coordinates (vertex {i}"
+                             f"{', after the transform' if tr is not None else ''})", path)
+    m = np.abs(V).max(axis=1)
+    i = int(np.argmax(m))
+    check_plausible_coordinates(V[i:i + 1], path, f"vertex {i}{' (after the transform)' if tr is not None else ''}")
+    ext = V.max(axis=0) - V.min(axis=0)
+    if np.any(ext > MAX_EXTENT_M):
+        j = int(np.argmax(ext))
+        med = float(np.median(V[:, j]))
+        i = int(np.argmax(np.abs(V[:, j] - med)))
+        raise ModelFileError(f"the vertices span {ext[j]:.3g} in {'xyz'[j]} (more than {MAX_EXTENT_M:.0e}): "
+                             f"far-off vertex {i} with {'xyz'[j]} = {V[i, j]:.6g}", path)
+    return V
 
 
 def _lod_value(lod: Any) -> float:
@@ -155,21 +249,12 @@ def read_cityjson(path: str | Path, crs: Any = None, frame: Any = None, lod: Any
     cos = doc.get("CityObjects")
     if not isinstance(cos, dict):
         raise ModelFileError("CityJSON without a 'CityObjects' object", path)
-    try:
-        V = np.asarray(doc.get("vertices", []), dtype=float).reshape(-1, 3)
-    except (ValueError, TypeError) as exc:
-        raise ModelFileError(f"bad 'vertices' array ({exc})", path) from None
-    tr = doc.get("transform")
-    if tr is not None:
-        try:
-            V = V * np.asarray(tr["scale"], dtype=float) + np.asarray(tr["translate"], dtype=float)
-        except (KeyError, ValueError, TypeError) as exc:
-            raise ModelFileError(f"bad 'transform' ({exc})", path) from None
-    if not np.all(np.isfinite(V)):
-        raise ModelFileError("NaN or infinite vertex coordinates", path)
+    V = _vertices(doc, path)
     nV = len(V)
     md = doc.get("metadata")
     ref = md.get("referenceSystem") if isinstance(md, dict) else None
+    if ref is not None and not isinstance(ref, (str, dict)):
+        raise ModelFileError(f"'metadata.referenceSystem' must be a string (got {_short(ref)})", path)
     srs = crs_from_reference_system(ref)
     file_crs = resolve_file_crs({srs} if srs else set(), crs, path, "no metadata.referenceSystem in the file")
 
@@ -192,18 +277,27 @@ def read_cityjson(path: str | Path, crs: Any = None, frame: Any = None, lod: Any
         if not isinstance(o, dict):
             raise ModelFileError(f"CityObject {oid!r} is not a JSON object", path)
         otype = o.get("type")
+        if not isinstance(otype, str):
+            what = "no 'type'" if otype is None else f"'type' {_short(otype)} (must be a string)"
+            raise ModelFileError(f"CityObject {oid!r} has {what}", path)
         if otype not in _OBJECT_TYPES:
             continue
+        par = o.get("parents")
+        if par is None and "parent" in o:  # CityJSON 1.0 drafts
+            par = [o["parent"]]
+        if par is not None and (not isinstance(par, list) or not all(isinstance(x, str) for x in par)):
+            raise ModelFileError(f"CityObject {oid!r}: 'parents' must be an array of CityObject ids (got "
+                                 f"{_short(par)})", path)
         if otype == "Building":
             n_b += 1
         elif otype == "BuildingPart":
             n_p += 1
-            par = o.get("parents") or ([o["parent"]] if "parent" in o else [])
             if par:
                 parts[oid] = par[0]
-        if aoi is not None and not _object_in_aoi(o, V, aoi):
-            continue
+        _geometry_list(oid, o, path)
         try:
+            if aoi is not None and not _object_in_aoi(o, V, aoi):
+                continue
             _read_object(oid, o, lod, ring, polys, counts, used_lods, path)
         except ModelFileError:
             raise
@@ -218,7 +312,7 @@ def read_cityjson(path: str | Path, crs: Any = None, frame: Any = None, lod: Any
 def _read_object(oid: str, o: dict, lod: Any, ring: Any, polys: list, counts: dict, used_lods: set,
                  path: Path) -> None:
     """Polygons of one CityObject's chosen geometries (appended to polys; semantic surfaces counted)."""
-    for gi, g in enumerate(_choose_geometries(o.get("geometry", []) or [], lod)):
+    for gi, g in enumerate(_choose_geometries(_geometry_list(oid, o, path), lod)):
         used_lods.add(str(g.get("lod")))
         gtype = g.get("type")
         b = g.get("boundaries", [])
@@ -262,7 +356,7 @@ def _object_in_aoi(o: dict, V: np.ndarray, aoi: Any) -> bool:
         if isinstance(b, list):
             for x in b:
                 walk(x)
-        elif isinstance(b, int) and 0 <= b < len(V):
+        elif isinstance(b, int) and not isinstance(b, bool) and 0 <= b < len(V):
             idx.append(b)
 
     for g in o.get("geometry", []) or []:
