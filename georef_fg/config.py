@@ -59,6 +59,10 @@ class AssignmentConfig(_Frozen):
     polygon_buffer_m: float = Field(0.2, ge=0)
     min_points_per_plane: int = Field(5, ge=1)
     mad_k: float = Field(3.0, gt=0)
+    # per-plane surface test (objectspace/assignment.py, step 5): a plane's points whose residuals trend across
+    # them by more than 2 * generalisation_allowance_m at more than this angle to the plane lie on another
+    # surface (balcony slab, reveal, the ground); 90 disables the test
+    max_surface_angle_deg: float = Field(20.0, gt=0, le=90)
     use_roofs: bool = False
     use_dtm: bool = True
     dtm_gate_m: float = Field(0.5, gt=0)

@@ -19,7 +19,7 @@ import sys
 import tempfile
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -332,16 +332,18 @@ def finite_rows(result: EstimationResult) -> np.ndarray:
             & np.all(np.isfinite(diag), axis=1) & np.isfinite(result.times_s))
 
 
-def write_estimate(out_dir: Path, name: str, result: EstimationResult, frame: Any) -> int:
+def write_estimate(out_dir: Path, name: str, result: EstimationResult, frame: Any,
+                   degenerate_axes: Sequence[str] | None = None) -> int:
     """trajectory_<name>.csv/.tum and covariance_<name>.npy; epochs with non-finite values are left out
-    (counted, returned, logged)."""
+    (counted, returned, logged). degenerate_axes: K labels for the CSV column (None: left empty)."""
     ok = finite_rows(result)
     n_bad = int((~ok).sum())
     if n_bad:
         log.warning("%s: %d epochs with non-finite pose or covariance left out of the results", name, n_bad)
     xyz = np.asarray(frame.to_project(result.positions[ok]), float).reshape(-1, 3)
+    labels = None if degenerate_axes is None else [a for a, keep in zip(degenerate_axes, ok) if keep]
     table = rio.trajectory_table(result.times_s[ok], xyz, result.euler_rad[ok], result.covariances[ok],
-                                 result.n_points[ok], result.n_planes[ok])
+                                 result.n_points[ok], result.n_planes[ok], labels)
     csv_path, tum_path, cov_path = rio.trajectory_paths(out_dir, name)
     rio.write_trajectory_csv(csv_path, table)
     rio.write_tum(tum_path, table)
@@ -387,6 +389,83 @@ def estimator_stats(result: EstimationResult, wall_s: float, duration_s: float, 
         "mean_iterations": float(it.mean()) if it.size else 0.0,
         "diagnostics": _scalar_diagnostics(result.diagnostics),
     }
+
+
+# ---------------------------------------------------------------------------------------- degeneracy
+class RecordingAssigner:
+    """The run's Assigner, keeping per epoch the last assignment an estimator asked for (its final one).
+
+    Epochs are recognised by the identity of their `points_b` array (every estimator passes `ep.points_b`);
+    kept per epoch: (points_b (M,3) body m, normals (M,3) world, sigma_m (M,) m), what the degeneracy analysis
+    needs. Calls with other arrays pass through and are counted (`unmatched`). Costs one dict look-up per call.
+    """
+
+    def __init__(self, inner: Assigner, epochs: Sequence[Epoch]) -> None:
+        self.inner = inner
+        self._epochs = list(epochs)          # holds the arrays: their ids stay unique while we look them up
+        self._index = {id(e.points_b): k for k, e in enumerate(self._epochs)}
+        self.assignments: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None] * len(self._epochs)
+        self.n_calls = 0
+        self.unmatched = 0
+
+    def assign(self, points_b: np.ndarray, pose: Any, pose_cov: np.ndarray) -> Any:
+        a = self.inner.assign(points_b, pose, pose_cov)
+        self.n_calls += 1
+        k = self._index.get(id(points_b))
+        if k is not None and self._epochs[k].points_b is points_b:
+            self.assignments[k] = (a.points_b, a.normals, a.sigma_m)
+        else:
+            self.unmatched += 1
+        return a
+
+    def __getattr__(self, name: str) -> Any:      # anything else an estimator asks the assigner for
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
+def analyse_degeneracy(result: EstimationResult, epochs: Sequence[Epoch], recorded: Sequence[Any] | None,
+                       assigner: Assigner | None = None) -> tuple[list[str], Any] | None:
+    """Weakly constrained pose axes per epoch of `result` (georef_fg.evaluation.degeneracy.analyse_run).
+
+    recorded: per epoch of `epochs` the assignment the estimator used (RecordingAssigner.assignments) or
+    None. Epochs of the result with assigned points but nothing recorded are re-assigned at the estimated
+    pose with `assigner` (report.clouds.assign_with_poses). The rows are evaluated at the estimated poses.
+    Cost: ~0.17 ms per epoch of ~600 points (one 6x6 information and eigen-decomposition per epoch).
+    Returns (K labels, "" = none or a non-finite epoch; RunDegeneracy of the finite epochs), or None for an
+    estimator that assigns no points (lkf, pose information).
+    """
+    from georef_fg.evaluation.degeneracy import analyse_run
+
+    K = result.epochs
+    if K == 0:
+        return None
+    et = np.array([e.time_s for e in epochs], dtype=float)
+    j = np.clip(np.searchsorted(et, result.times_s - 1e-9), 0, len(et) - 1)
+    matched = np.abs(et[j] - result.times_s) <= 1e-6
+    rec = list(recorded) if recorded is not None else [None] * len(epochs)
+    asg: list[Any] = [rec[jk] if m else None for jk, m in zip(j, matched)]
+    npts = np.asarray(result.n_points, dtype=int)
+    if all(a is None for a in asg) and not npts.any():
+        return None                                   # not an estimator on the point observations
+    ok = finite_rows(result)
+    missing = [k for k in range(K) if asg[k] is None and npts[k] > 0 and ok[k] and matched[k]]
+    if missing and assigner is not None:
+        from georef_fg.report.clouds import assign_with_poses
+
+        log.debug("%s: re-assigning %d epochs at the estimated poses for the degeneracy", result.name,
+                  len(missing))
+        out: list[Any] = []
+        assign_with_poses(assigner, [epochs[j[k]].points_b for k in missing], result.positions[missing],
+                          result.euler_rad[missing], np.asarray(result.covariances, float)[missing], out)
+        for k, a in zip(missing, out):
+            asg[k] = a
+    idx = np.flatnonzero(ok)
+    deg = analyse_run([asg[k] for k in idx], [(result.positions[k], result.euler_rad[k]) for k in idx])
+    labels = [""] * K
+    for k, lab in zip(idx, deg.labels):
+        labels[k] = lab
+    return labels, deg
 
 
 # ---------------------------------------------------------------------------------------- provenance
@@ -515,6 +594,9 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
     estimators: registry names or Estimator instances (default: cfg.estimators). The pose information, when the
     dataset has one, is added as the pseudo-estimator "pose"; an isam2 result's diagnostics["smoothed"] is
     written as "isam2-smoothed". A failing estimator is logged and recorded (summary "error"), the others run.
+    Every estimator that assigns points gets its epochs' degeneracy (analyse_degeneracy on the assignments it
+    used, recorded by a RecordingAssigner): the `degenerate_axes` CSV column, "degenerate_epochs" (epochs per
+    weak axis), "degenerate_epochs_total" and "degeneracy_s" in its summary entry, one warning line.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -569,9 +651,22 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
     results: dict[str, EstimationResult] = {}
     failed: dict[str, str] = {}
 
-    def record(name: str, result: EstimationResult, wall: float) -> None:
-        n_bad = write_estimate(out_dir, name, result, dataset.frame)
+    def record(name: str, result: EstimationResult, wall: float, rec: RecordingAssigner | None = None) -> None:
+        labels, deg_stats = None, {}
+        if rec is not None:
+            t_deg = time.perf_counter()
+            found = analyse_degeneracy(result, epoch_list, rec.assignments, assigner)
+            if found is not None:
+                labels, deg = found
+                deg_stats = {"degenerate_epochs": dict(deg.epochs_per_axis),
+                             "degenerate_epochs_total": deg.n_degenerate,
+                             "degeneracy_s": time.perf_counter() - t_deg}
+                text = deg.warning_text()
+                if text:
+                    log.warning("%s: %s", name, text)
+        n_bad = write_estimate(out_dir, name, result, dataset.frame, labels)
         stats = estimator_stats(result, wall, duration, n_bad)
+        stats.update(deg_stats)
         summary["estimators"][name] = stats
         rio.atomic_write_text(ckpt_dir / f"{name}.json", json.dumps(
             rio.to_jsonable({"fingerprint": fp, "stats": stats}), allow_nan=False))
@@ -601,7 +696,8 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
             continue
         try:
             est = get_estimator(item) if isinstance(item, str) else item
-            result, wall = run_estimator(est, epoch_list, ctx, progress)
+            rec = RecordingAssigner(assigner, epoch_list)
+            result, wall = run_estimator(est, epoch_list, replace(ctx, assigner=rec), progress)
         except ImportError as e:
             failed[name] = f"not available ({e})"
             log.error("%s: not available: %s", name, e)
@@ -612,10 +708,11 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
             log.error("%s failed: %s", name, failed[name], exc_info=not isinstance(e, GeorefError))
             summary["estimators"][name] = {"error": failed[name]}
             continue
-        record(name, result, wall)
+        record(name, result, wall, rec)
         smoothed = result.diagnostics.get("smoothed")
         if isinstance(smoothed, EstimationResult):
-            record(name + SMOOTHED_SUFFIX, smoothed, wall)
+            record(name + SMOOTHED_SUFFIX, smoothed, wall, rec)   # the filter's assignments, smoothed poses
+        del rec
 
     # 6. evaluation from the written files (the same path as `georef-fg evaluate`)
     summary["dataset"].update(_assigned_statistics(summary))

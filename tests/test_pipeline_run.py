@@ -315,3 +315,80 @@ def test_a_fresh_run_removes_stale_estimators(tmp_path):
     assert set(s["estimators"]) == {"pose", "lkf"}
     assert rio.list_trajectories(out) == ["lkf", "pose"]
     assert not (out / "covariance_iekf.npy").exists()
+
+
+class WallAssigner:
+    """Assigns every point: to one plane of normal east on even calls' epochs (a canyon: north, up and two
+    angles unconstrained), to three orthogonal planes (round robin) otherwise; sigma 2 cm."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def assign(self, points_b, pose, pose_cov):
+        self.calls += 1
+        P = np.asarray(points_b, float)
+        M = len(P)
+        if int(round(float(np.abs(P).sum()) * 1e3)) % 2 == 0:
+            nrm = np.tile([1.0, 0.0, 0.0], (M, 1))
+        else:
+            nrm = np.eye(3)[np.arange(M) % 3]
+        return Assignment(P, nrm, np.zeros(M), np.full(M, 0.02), np.zeros(M, dtype=int), ("w",), ("model",))
+
+
+class AssigningEstimator(OracleEstimator):
+    """The oracle that assigns every epoch's own points_b (as the real estimators do); `copy` passes copies
+    instead (nothing recognisable: the pipeline must re-assign at the estimated poses)."""
+
+    def __init__(self, name, dataset, copy=False):
+        super().__init__(name, dataset)
+        self.copy = copy
+
+    def run(self, epochs, ctx, progress=None):
+        for ep in epochs:
+            ctx.assigner.assign(ep.points_b.copy() if self.copy else ep.points_b, ctx.initial.pose, np.eye(6))
+        return super().run(epochs, ctx, progress)
+
+
+def test_degenerate_axes_column_summary_and_warning(tmp_path, caplog):
+    from georef_fg.evaluation.degeneracy import analyse_run
+
+    ds = make_dataset(tmp_path)
+    out = tmp_path / "r"
+    assigner = WallAssigner()
+    with caplog.at_level(logging.WARNING):
+        res = run(ds, EstimationConfig(), [AssigningEstimator("iekf", ds), AssigningEstimator("smoother", ds, True),
+                                           NoPointsEstimator("lkf", ds)], out, assigner=assigner)
+    # an independent analysis: the same assignments at the estimated poses
+    epochs = prepare_epochs(ds, EstimationConfig())
+    tr = res.results["iekf"]
+    asg = [WallAssigner().assign(e.points_b, None, None) for e in epochs]
+    expected = analyse_run(asg, list(zip(tr.positions, tr.euler_rad))).labels
+    assert any(expected) and not all(expected)          # both kinds of epochs occur
+    s = rio.read_summary(out)
+    for name in ("iekf", "smoother"):
+        labels = rio.read_trajectory_csv(out / f"trajectory_{name}.csv").degenerate_axes
+        assert list(labels) == expected
+        e = s["estimators"][name]
+        assert e["degenerate_epochs"] == {ax: sum(ax in lab.split(";") for lab in labels)
+                                          for ax in ("east", "north", "up", "omega", "phi", "kappa")}
+        assert e["degenerate_epochs_total"] == sum(bool(lab) for lab in labels)
+        assert f"{name}: {e['degenerate_epochs_total']} of {K} epochs" in caplog.text
+    assert s["estimators"]["iekf"]["degenerate_epochs"]["north"] > 0
+    assert s["estimators"]["iekf"]["degenerate_epochs"]["east"] == 0
+    # iekf: K + 1 calls (the oracle also assigns epoch 0 once more); the smoother's K copies were not
+    # recognised, its epoch 0 was (the oracle's call): the other K - 1 epochs re-assigned at its poses
+    assert assigner.calls == (K + 1) + (K + 1) + (K - 1)
+    for name in ("lkf", "pose"):   # no point observations: the column stays empty, no summary entry
+        assert set(rio.read_trajectory_csv(out / f"trajectory_{name}.csv").degenerate_axes) == {""}
+        assert "degenerate_epochs" not in s["estimators"][name]
+
+
+class NoPointsEstimator(OracleEstimator):
+    def _result(self, name, epochs, offset):
+        r = super()._result(name, epochs, offset)
+        z = np.zeros(len(epochs), dtype=int)
+        return EstimationResult(**{**r.__dict__, "n_points": z, "n_planes": z, "assigned_plane_ids": ()})
+
+    def run(self, epochs, ctx, progress=None):
+        return self._result(self.name, epochs, self.offset)
+

@@ -32,7 +32,12 @@ def test_report_of_a_short_pipeline_run(tmp_path):
     doc = lhtml.fromstring(path.read_text())
     figs = {f.get("id") for f in doc.iter("figure")}
     assert figs == {"fig-plan_view", "fig-clouds", "fig-pose_change", "fig-pose_information_deviation",
-                    "fig-pose_change_pose", "fig-cumulative_rmse", "fig-error_bands", "fig-nees"}
+                    "fig-pose_change_pose", "fig-cumulative_rmse", "fig-error_bands", "fig-nees",
+                    "fig-degeneracy"}
+    # the degeneracy of the IEKF's epochs (lkf has no point observations): table row = summary.json
+    deg_rows = {tr.get("data-estimator") for tr in doc.get_element_by_id("degeneracy-table").iter("tr")
+                if tr.get("data-estimator")}
+    assert deg_rows == {"iekf"} and "degenerate_epochs" in summary["estimators"]["iekf"]
     rows = {tr.get("data-estimator"): tr for tr in doc.get_element_by_id("summary-table").iter("tr")
             if tr.get("data-estimator")}
     assert set(rows) == {"pose", "lkf", "iekf"} == set(summary["estimators"])
@@ -48,7 +53,7 @@ def test_report_of_a_short_pipeline_run(tmp_path):
     assert all_las.header.parse_crs().equals(ass_las.header.parse_crs())
     assert "25832" in crs_name and "UTM zone 32N" in all_las.header.parse_crs().name
     assert 0 < len(ass_las.points) <= len(all_las.points)
-    traj = np.loadtxt(out / "trajectory_iekf.csv", delimiter=",", skiprows=1)
+    traj = np.loadtxt(out / "trajectory_iekf.csv", delimiter=",", skiprows=1, usecols=range(15))
     centre = traj[:, 1:4].mean(axis=0)
     xyz = np.column_stack([all_las.x, all_las.y, all_las.z])
     assert np.median(np.linalg.norm(xyz[:, :2] - centre[:2], axis=1)) < 60.0   # around the street, project CRS

@@ -49,6 +49,8 @@ def test_every_plot_writes_a_png(tmp_path, rng, K):
                                (t, planes > 10, "constraint active", True)),
         F.plot_error_bands(tmp_path / "eb.png", {"isam2": (t, err, sig), "smoother": (t, err / 2, sig / 2)}),
         F.plot_nees(tmp_path / "nees.png", {"iekf": (t, np.sum((err / sig) ** 2, axis=1))}, 3, (0.22, 9.35)),
+        F.plot_degeneracy(tmp_path / "deg.png", {"iekf": (t, np.where(planes > 10, "", "north;kappa")),
+                                                 "isam2": (t, [""] * K)}),
     ]
     for p in paths:
         assert p.is_file() and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -58,3 +60,14 @@ def test_style_is_fixed_per_estimator():
     assert F.style("iekf")["color"] != F.style("lkf")["color"]
     assert F.style("iekf") == F.style("iekf", 5)
     assert F.style("unknown-thing", 0)["color"] in F.OKABE_ITO.values()
+
+
+def test_weak_axis_matrix_and_runs():
+    W = F.weak_axis_matrix(["", "north;kappa", "north", "", "east;north;up;omega;phi;kappa"])
+    assert W.shape == (6, 5)
+    np.testing.assert_array_equal(W[1], [False, True, True, False, True])      # north
+    np.testing.assert_array_equal(W[5], [False, True, False, False, True])     # kappa
+    assert W[:, 4].all() and not W[:, 0].any() and not W[:, 3].any()
+    a, b = F._runs(W[1])
+    assert a.tolist() == [1, 4] and b.tolist() == [3, 5]
+    assert F.weak_axis_matrix([]).shape == (6, 0)

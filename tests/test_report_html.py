@@ -59,6 +59,11 @@ def _truth(times: np.ndarray):
     return t, theta
 
 
+AXES6 = ("east", "north", "up", "omega", "phi", "kappa")
+#: degenerate_axes labels written per analysed estimator (filled by make_results).
+DEGENERATE: dict[str, list[str]] = {}
+
+
 def make_results(root: Path, with_clouds: bool = True):
     """Write a synthetic RESULTS_DIR; returns (fake dataset, {name: local-frame error (K,3)})."""
     rng = np.random.default_rng(7)
@@ -86,7 +91,12 @@ def make_results(root: Path, with_clouds: bool = True):
         if name == "pose":
             n_planes[:] = 0
             n_points[:] = 0
-        tab = rio.trajectory_table(times, frame.to_project(pos), th_true, cov, n_points, n_planes)
+        labels = None
+        if name not in ("pose", "lkf"):     # weak in north where few planes are seen, all axes in one gap
+            labels = np.where(n_planes < 10, "north", "").astype(object)
+            labels[100:104] = "east;north;up;omega;phi;kappa"
+            DEGENERATE[name] = list(labels)
+        tab = rio.trajectory_table(times, frame.to_project(pos), th_true, cov, n_points, n_planes, labels)
         rio.write_trajectory_csv(root / f"trajectory_{name}.csv", tab)
         rio.write_tum(root / f"trajectory_{name}.tum", tab)
         rio.write_covariances(root / f"covariance_{name}.npy", cov)
@@ -94,6 +104,9 @@ def make_results(root: Path, with_clouds: bool = True):
                "mean_assigned_points": 0.0 if n == "pose" else 360.25,
                "mean_assigned_planes": 0.0 if n == "pose" else 12.0,
                "distinct_facades": None if n == "pose" else 6} for i, n in enumerate(ERRORS)}
+    for n, labels in DEGENERATE.items():
+        est[n]["degenerate_epochs"] = {a: sum(a in lab.split(";") for lab in labels) for a in AXES6}
+        est[n]["degenerate_epochs_total"] = sum(bool(lab) for lab in labels)
     summary = {"dataset": {"name": "synthetic street", "epochs": K, "duration_s": (K - 1) / RATE_HZ,
                            "trajectory_length_m": 4.0 * (K - 1) / RATE_HZ, "rate_hz": RATE_HZ,
                            "points_per_epoch": {"captured": 5000, "subsampled": 800, "assigned": 350},
@@ -140,7 +153,7 @@ def report(tmp_path_factory):
 EXPECTED_FIGURES = {"plan_view": "plan_view.png", "clouds": "clouds_iekf.png", "pose_change": "pose_change_iekf.png",
                     "pose_information_deviation": "pose_information_deviation.png",
                     "pose_change_pose": "pose_change_pose.png", "cumulative_rmse": "cumulative_rmse.png",
-                    "error_bands": "error_bands.png", "nees": "nees.png"}
+                    "error_bands": "error_bands.png", "nees": "nees.png", "degeneracy": "degeneracy.png"}
 
 
 def test_summary_consistent_with_known_errors(report):
@@ -250,7 +263,33 @@ def test_report_without_reference(tmp_path):
     path = build_report(tmp_path, dataset=dataset, clouds=False)
     doc = lhtml.fromstring(path.read_text())
     assert {f.get("id") for f in doc.iter("figure")} == {"fig-plan_view", "fig-pose_change",
-                                                                 "fig-pose_change_pose"}
+                                                                 "fig-pose_change_pose", "fig-degeneracy"}
     assert "no laser-tracker reference" in path.read_text()
     cells = [td.text_content() for td in doc.get_element_by_id("summary-table").iter("td")]
     assert "–" in cells
+
+
+def test_degeneracy_figure_and_table(report):
+    """The weak-axes raster is drawn after the cumulative RMSE; the table's cells equal summary.json, whose
+    counts equal the CSV labels; estimators without analysis (pose, lkf) are not listed."""
+    from georef_fg.report.build import degeneracy_series
+    from georef_fg.report.figures import weak_axis_matrix
+
+    root, path, dataset, _ = report
+    doc = lhtml.fromstring(path.read_text())
+    ids = [f.get("id") for f in doc.iter("figure")]
+    assert ids.index("fig-degeneracy") == ids.index("fig-cumulative_rmse") + 1
+    s = rio.read_summary(root)
+    table = doc.get_element_by_id("degeneracy-table")
+    rows = {tr.get("data-estimator"): tr for tr in table.iter("tr") if tr.get("data-estimator")}
+    assert set(rows) == set(DEGENERATE) == {"iekf", "isam2", "smoother"}
+    for name, tr in rows.items():
+        cells = {td.get("data-key"): td.get("data-value") for td in tr.iter("td")}
+        e = s["estimators"][name]
+        W = weak_axis_matrix(rio.read_trajectory_csv(root / f"trajectory_{name}.csv").degenerate_axes)
+        assert int(cells[f"estimators.{name}.degenerate_epochs_total"]) == e["degenerate_epochs_total"] \
+            == int(W.any(axis=0).sum())
+        for i, a in enumerate(AXES6):
+            assert int(cells[f"estimators.{name}.degenerate_epochs.{a}"]) == e["degenerate_epochs"][a] \
+                == int(W[i].sum())
+    assert list(degeneracy_series(load_results(root, dataset=dataset))) == ["iekf", "isam2", "smoother"]

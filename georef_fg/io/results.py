@@ -3,8 +3,11 @@
 Files (all written atomically: a temporary file in the same folder, then `os.replace`):
 - `summary.json`: {"dataset", "config", "version", "preprocess_s", "estimators": {name: {...}}}; no NaN
   (non-finite numbers are written as null).
-- `trajectory_<name>.csv`: columns TRAJECTORY_COLUMNS; positions in the PROJECT CRS (metres), angles in
-  degrees; the standard deviations are those of the estimator in the local ENU axes (m, deg).
+- `trajectory_<name>.csv`: columns TRAJECTORY_COLUMNS (ARCHITECTURE.md's 15, first and in this order), then
+  EXTRA_TRAJECTORY_COLUMNS: `degenerate_axes`, the pose axes the epoch's assigned planes leave weakly
+  constrained (georef_fg.evaluation.degeneracy), e.g. `north;kappa`, empty when none or not analysed (lkf,
+  pose, truth); positions in the PROJECT CRS (metres), angles in degrees; the standard deviations are those
+  of the estimator in the local ENU axes (m, deg).
 - `trajectory_<name>.tum`: `t tx ty tz qx qy qz qw` (TUM format, space separated, no header), positions in the
   project CRS, quaternion of R(theta) body -> local ENU world, Hamilton convention, qw >= 0.
 - `covariance_<name>.npy`: (K, 6, 6) float64 covariances [e, n, u, omega, phi, kappa] (m, rad), local ENU;
@@ -25,7 +28,7 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -35,6 +38,11 @@ from georef_fg.errors import DataError
 TRAJECTORY_COLUMNS = ("time", "east", "north", "up", "omega_deg", "phi_deg", "kappa_deg",
                       "sigma_east", "sigma_north", "sigma_up", "sigma_omega_deg", "sigma_phi_deg",
                       "sigma_kappa_deg", "n_points", "n_planes")
+#: Written after TRAJECTORY_COLUMNS; optional when reading (older files lack them).
+DEGENERATE_AXES_COLUMN = "degenerate_axes"
+EXTRA_TRAJECTORY_COLUMNS = (DEGENERATE_AXES_COLUMN,)
+#: Columns holding text, not numbers.
+TEXT_COLUMNS = frozenset({DEGENERATE_AXES_COLUMN})
 REFERENCE_COLUMNS = ("time", "east", "north", "up")
 SUMMARY_FILE = "summary.json"
 
@@ -70,7 +78,8 @@ class TrajectoryTable:
     """One trajectory as stored in `trajectory_<name>.csv`; K rows.
 
     times_s (K,); xyz (K,3) PROJECT CRS m; euler_deg (K,3) (omega, phi, kappa) deg w.r.t. local ENU;
-    sigmas (K,6) [e, n, u (m), omega, phi, kappa (deg)] in the local ENU axes; n_points, n_planes (K,) int.
+    sigmas (K,6) [e, n, u (m), omega, phi, kappa (deg)] in the local ENU axes; n_points, n_planes (K,) int;
+    degenerate_axes: K labels like "north;kappa" ("" = none), or None (not analysed: written as empty).
     """
 
     times_s: FloatArray
@@ -79,6 +88,7 @@ class TrajectoryTable:
     sigmas: FloatArray
     n_points: np.ndarray
     n_planes: np.ndarray
+    degenerate_axes: tuple[str, ...] | None = None
 
     def __len__(self) -> int:
         return int(self.times_s.shape[0])
@@ -86,8 +96,10 @@ class TrajectoryTable:
 
 def trajectory_table(times_s: FloatArray, xyz_project: FloatArray, euler_rad: FloatArray,
                      covariances: FloatArray | None, n_points: np.ndarray | None = None,
-                     n_planes: np.ndarray | None = None) -> TrajectoryTable:
-    """Build a TrajectoryTable from arrays (euler in rad, covariances (K,6,6) in m/rad, local ENU)."""
+                     n_planes: np.ndarray | None = None,
+                     degenerate_axes: Sequence[str] | None = None) -> TrajectoryTable:
+    """Build a TrajectoryTable from arrays (euler in rad, covariances (K,6,6) in m/rad, local ENU);
+    degenerate_axes: K labels ("" = none) or None."""
     K = len(times_s)
     if covariances is None:
         sig = np.zeros((K, 6))
@@ -99,7 +111,19 @@ def trajectory_table(times_s: FloatArray, xyz_project: FloatArray, euler_rad: Fl
     return TrajectoryTable(np.asarray(times_s, float), np.asarray(xyz_project, float),
                            np.degrees(np.asarray(euler_rad, float)), sig,
                            zeros if n_points is None else np.asarray(n_points, dtype=int),
-                           zeros if n_planes is None else np.asarray(n_planes, dtype=int))
+                           zeros if n_planes is None else np.asarray(n_planes, dtype=int),
+                           None if degenerate_axes is None else tuple(str(a) for a in degenerate_axes))
+
+
+def _check_labels(table: TrajectoryTable, path: Path) -> None:
+    labels = table.degenerate_axes
+    if labels is None:
+        return
+    if len(labels) != len(table):
+        raise DataError(f"{len(labels)} degenerate_axes labels for {len(table)} rows", path)
+    bad = next((a for a in labels if any(c in a for c in ',\n\r"')), None)
+    if bad is not None:
+        raise DataError(f"degenerate_axes label {bad!r} contains a CSV separator", path)
 
 
 def _check_finite(table: TrajectoryTable, path: Path) -> None:
@@ -111,26 +135,30 @@ def _check_finite(table: TrajectoryTable, path: Path) -> None:
 
 
 def format_trajectory_csv(table: TrajectoryTable) -> str:
-    """CSV text: header TRAJECTORY_COLUMNS; time %.6f s, coordinates %.6f m, angles %.9f deg, sigmas %.6e."""
+    """CSV text: header TRAJECTORY_COLUMNS + EXTRA_TRAJECTORY_COLUMNS; time %.6f s, coordinates %.6f m,
+    angles %.9f deg, sigmas %.6e, degenerate_axes as text (empty when none or not analysed)."""
     buf = io.StringIO()
-    buf.write(",".join(TRAJECTORY_COLUMNS) + "\n")
+    buf.write(",".join(TRAJECTORY_COLUMNS + EXTRA_TRAJECTORY_COLUMNS) + "\n")
+    labels = table.degenerate_axes or ("",) * len(table)
     for k in range(len(table)):
         e, n, u = table.xyz[k]
         o, p, ka = table.euler_deg[k]
         s = table.sigmas[k]
         buf.write(f"{table.times_s[k]:.6f},{e:.6f},{n:.6f},{u:.6f},{o:.9f},{p:.9f},{ka:.9f},"
                   f"{s[0]:.6e},{s[1]:.6e},{s[2]:.6e},{s[3]:.6e},{s[4]:.6e},{s[5]:.6e},"
-                  f"{int(table.n_points[k])},{int(table.n_planes[k])}\n")
+                  f"{int(table.n_points[k])},{int(table.n_planes[k])},{labels[k]}\n")
     return buf.getvalue()
 
 
 def write_trajectory_csv(path: str | Path, table: TrajectoryTable) -> Path:
     p = Path(path)
     _check_finite(table, p)
+    _check_labels(table, p)
     return atomic_write_text(p, format_trajectory_csv(table))
 
 
 def _read_csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Columns by (lower-case) header name: float arrays, except TEXT_COLUMNS (arrays of str)."""
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -142,21 +170,27 @@ def _read_csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.nda
     missing = [c for c in required if c not in header]
     if missing:
         raise DataError(f"missing column(s) {', '.join(missing)} (header: {', '.join(header)})", path)
+    rows = [ln.split(",") for ln in lines[1:]]
+    bad = next((i for i, r in enumerate(rows) if len(r) != len(header)), None)
+    if bad is not None:
+        raise DataError(f"rows have {len(rows[bad])} values, the header {len(header)} (row {bad + 1})", path)
+    num = [i for i, h in enumerate(header) if h not in TEXT_COLUMNS]
     try:
-        data = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]], dtype=float)
+        data = np.array([[float(r[i]) for i in num] for r in rows], dtype=float).reshape(len(rows), len(num))
     except ValueError as e:
         raise DataError(f"not a numeric CSV ({e})", path) from None
-    if data.size == 0:
-        data = np.zeros((0, len(header)))
-    if data.shape[1] != len(header):
-        raise DataError(f"rows have {data.shape[1]} values, the header {len(header)}", path)
     if not np.all(np.isfinite(data)):
         raise DataError("non-finite values in CSV", path)
-    return {h: data[:, i] for i, h in enumerate(header)}
+    out: dict[str, np.ndarray] = {header[i]: data[:, j] for j, i in enumerate(num)}
+    for i, h in enumerate(header):
+        if h in TEXT_COLUMNS:
+            out[h] = np.array([r[i].strip() for r in rows], dtype=object)
+    return out
 
 
 def read_trajectory_csv(path: str | Path) -> TrajectoryTable:
-    """Read a `trajectory_<name>.csv` (any column order; the TRAJECTORY_COLUMNS must be present)."""
+    """Read a `trajectory_<name>.csv` (any column order; the TRAJECTORY_COLUMNS must be present, the
+    `degenerate_axes` column is optional: None without it)."""
     p = Path(path)
     c = _read_csv_columns(p, TRAJECTORY_COLUMNS)
     return TrajectoryTable(
@@ -165,7 +199,9 @@ def read_trajectory_csv(path: str | Path) -> TrajectoryTable:
         euler_deg=np.column_stack([c["omega_deg"], c["phi_deg"], c["kappa_deg"]]),
         sigmas=np.column_stack([c["sigma_east"], c["sigma_north"], c["sigma_up"], c["sigma_omega_deg"],
                                 c["sigma_phi_deg"], c["sigma_kappa_deg"]]),
-        n_points=c["n_points"].astype(int), n_planes=c["n_planes"].astype(int))
+        n_points=c["n_points"].astype(int), n_planes=c["n_planes"].astype(int),
+        degenerate_axes=(tuple(str(a) for a in c[DEGENERATE_AXES_COLUMN]) if DEGENERATE_AXES_COLUMN in c
+                         else None))
 
 
 # ------------------------------------------------------------------------------------------------------- TUM

@@ -75,7 +75,8 @@ from georef_fg.estimators.base import Assignment
 log = logging.getLogger(__name__)
 
 __all__ = ["PlaneAssigner", "AssignmentStats", "pose_normal_jacobian", "predicted_sigma",
-           "group_median", "robust_inliers", "PolygonIndex", "FacadeGrid", "MAD_SCALE_FLOOR_M"]
+           "group_median", "robust_inliers", "PolygonIndex", "FacadeGrid", "MAD_SCALE_FLOOR_M",
+           "surface_outliers", "attitude_sigma"]
 
 #: Smallest robust scale (m) of the per-plane MAD test (see module docstring, step 4).
 MAD_SCALE_FLOOR_M = 0.01
@@ -242,6 +243,66 @@ def robust_inliers(s: FloatArray, group: np.ndarray, n_groups: int, k: float,
     if sigma_rot_m is not None:
         scale = np.maximum(scale, sigma_rot_m)
     return dev <= k * scale
+
+
+# --------------------------------------------------------------------------------------------------------------
+# surface test per plane
+# --------------------------------------------------------------------------------------------------------------
+def attitude_sigma(C: FloatArray | None, E: FloatArray) -> float:
+    """Largest standard deviation (rad) of the predicted attitude as a rotation vector: sqrt of the largest
+    eigenvalue of E Sigma_theta E^T (E = world_angular_rate_matrix); 0 without a covariance."""
+    if C is None:
+        return 0.0
+    return float(np.sqrt(max(np.linalg.eigvalsh(E @ C[3:, 3:] @ E.T)[-1], 0.0)))
+
+
+def surface_outliers(pw: FloatArray, s: FloatArray, grp: np.ndarray, labels: np.ndarray, n_facades: int,
+                     u: FloatArray, v: FloatArray, max_angle_deg: float, trend_max_m: float,
+                     att_sigma_rad: float = 0.0, k: float = 3.0, min_std_m: float = 0.0625) -> np.ndarray:
+    """(G,) bool: groups (planes) whose points trend away from their plane (module docstring, step 5).
+
+    pw (M,3) world points (m), s (M,) their signed distances to the plane of their group, grp (M,) group index
+    in [0, G), labels (G,) plane labels (facade index < n_facades; others, the DTM cells, are never flagged),
+    u, v (n_facades,3) in-plane unit vectors of the facades. Per group the residuals are regressed on the
+    in-plane coordinates along the principal axes of the points' in-plane spread (closed-form 2x2 eigen
+    decomposition); along every axis with standard deviation sigma_k >= min_std_m the fitted slope g_k and
+    the trend across the points, |g_k| * 2 sqrt(3) sigma_k (the full width of a uniform spread), are compared
+    with tan(max_angle_deg) and trend_max_m. A group is flagged if on some axis both are exceeded, each
+    widened by what a rotation of the predicted pose by k * att_sigma_rad can do (slope k*att, trend
+    k*att*width). Groups with fewer than 3 points are not flagged."""
+    G = labels.size
+    grp = np.asarray(grp, dtype=np.int64)
+    n = np.bincount(grp, minlength=G).astype(float)
+    fidx = np.minimum(labels, n_facades - 1)[grp] if n_facades else np.zeros(grp.size, dtype=np.int64)
+    if n_facades == 0:
+        return np.zeros(G, dtype=bool)
+    cu = np.einsum("ij,ij->i", pw, u[fidx])
+    cv = np.einsum("ij,ij->i", pw, v[fidx])
+    nn = np.maximum(n, 1.0)
+
+    def centred(x: FloatArray) -> FloatArray:
+        return x - (np.bincount(grp, x, minlength=G) / nn)[grp]
+
+    du, dv, ds = centred(cu), centred(cv), centred(np.asarray(s, dtype=float))
+
+    def mom(x: FloatArray, y: FloatArray) -> FloatArray:
+        return np.bincount(grp, x * y, minlength=G) / nn
+
+    a, b, c = mom(du, du), mom(du, dv), mom(dv, dv)
+    su, sv = mom(du, ds), mom(dv, ds)
+    phi = 0.5 * np.arctan2(2.0 * b, a - c)
+    cp, sp = np.cos(phi), np.sin(phi)
+    lam = (a * cp * cp + 2.0 * b * cp * sp + c * sp * sp, a * sp * sp - 2.0 * b * cp * sp + c * cp * cp)
+    cov = (cp * su + sp * sv, -sp * su + cp * sv)
+    tan_max = math.tan(math.radians(min(max_angle_deg, 89.9))) + k * att_sigma_rad
+    bad = np.zeros(G, dtype=bool)
+    for lk, ck in zip(lam, cov):
+        sd = np.sqrt(np.maximum(lk, 0.0))
+        use = sd >= max(min_std_m, 1e-6)
+        slope = np.where(use, np.abs(ck) / np.where(use, lk, 1.0), 0.0)
+        width = 2.0 * math.sqrt(3.0) * sd
+        bad |= use & (slope > tan_max) & (slope * width > trend_max_m + k * att_sigma_rad * width)
+    return bad & (n >= 3) & (labels < n_facades)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -661,6 +722,7 @@ class AssignmentStats:
     n_dtm_assigned: int = 0
     n_model_planes: int = 0
     n_dtm_planes: int = 0
+    n_surface_rejected: int = 0  # points of model planes dropped by the surface test (step 5)
 
 
 class PlaneAssigner:
@@ -779,6 +841,15 @@ class PlaneAssigner:
             out[other] = np.asarray(self.dtm.cell_id(np.take(xy, other, axis=0)), dtype=np.int64)
         return out
 
+    def _off_surface(self, pw: FloatArray, s: FloatArray, grp: np.ndarray, labels: np.ndarray,
+                     C: FloatArray | None, E: FloatArray) -> np.ndarray:
+        """(G,) bool: model planes whose points lie on another surface (module docstring, step 5).
+
+        pw (M,3) world points, s (M,) their signed distances, grp (M,) group index into labels (G,)."""
+        return surface_outliers(pw, s, grp, labels, len(self._facade_ids), self._poly.u, self._poly.v,
+                                self.cfg.max_surface_angle_deg, 2.0 * self.cfg.generalisation_allowance_m,
+                                attitude_sigma(C, E), self.cfg.gate_k_sigma, 0.25 * self.cfg.voxel_size_m)
+
     def assign(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray) -> Assignment:
         """points_b (N,3) body frame m; pose: predicted body -> world; pose_cov (6,6) [t, theta] (m, rad)."""
         return self.assign_with_stats(points_b, pose, pose_cov)[0]
@@ -876,7 +947,7 @@ class PlaneAssigner:
         # points sorted by plane label (stable: input order within a plane); groups without further sorts
         sel = np.flatnonzero(label >= 0)
         sel = sel[np.argsort(label[sel], kind="stable")]
-        n_mad = n_small = 0
+        n_mad = n_small = n_surface = 0
         planes = np.zeros(0, dtype=np.int64)
         pidx = np.zeros(0, dtype=np.int64)
         if sel.size:
@@ -891,6 +962,10 @@ class PlaneAssigner:
             keep = _robust_contiguous(s_all[sel], grp, g_count, cfg.mad_k, srot_all[sel])
             n_mad = int(sel.size - keep.sum())
             sel, grp = sel[keep], grp[keep]
+            if cfg.max_surface_angle_deg < 90.0 and sel.size:
+                ok = ~self._off_surface(np.take(Pw, sel, axis=0), s_all[sel], grp, labels, C, E)[grp]
+                n_surface = int(sel.size - ok.sum())
+                sel, grp = sel[ok], grp[ok]
             counts = np.bincount(grp, minlength=labels.size)
             min_pts = np.where(labels < F, cfg.min_points_per_plane, cfg.min_dtm_points_per_cell)
             big = counts >= min_pts
@@ -900,7 +975,8 @@ class PlaneAssigner:
             planes = labels[big]
             pidx = (np.cumsum(big) - 1)[grp]
         if sel.size == 0:
-            stats = AssignmentStats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small)
+            stats = AssignmentStats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small,
+                                    n_surface_rejected=n_surface)
             self.last_stats = stats
             return Assignment(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
                               np.zeros(0, dtype=int), (), (), n_rejected=N), stats
@@ -927,6 +1003,6 @@ class PlaneAssigner:
                          n_rejected=int(N - sel.size))
         stats = AssignmentStats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small,
                                 n_assigned_model, int(sel.size) - n_assigned_model,
-                                int(is_model.sum()), int((~is_model).sum()))
+                                int(is_model.sum()), int((~is_model).sum()), n_surface)
         self.last_stats = stats
         return asg, stats

@@ -238,6 +238,7 @@ def make_figures(data: ResultsData, clouds: CloudSet | None = None) -> list[Figu
                                f"laser tracker over time, per axis and estimator; grey: {secondary[2]} "
                                f"({primary}) (cf. thesis Fig. 5.17/5.18). The last value of each curve is the "
                                "RMSE in the table."))
+        _add_degeneracy_figure(data, out, figs, t0)
 
         # filter vs smoother with +-3 sigma
         pair = [n for n in (_first(FILTERS, data.errors), _first(SMOOTHERS, data.errors)) if n]
@@ -261,7 +262,33 @@ def make_figures(data: ResultsData, clouds: CloudSet | None = None) -> list[Figu
             figs.append(FigureInfo("nees", p, "NEES of the reflector position (3 dof) against the laser tracker "
                                    "with the two-sided 95 % chi-square interval; inside in about 95 % of the "
                                    "epochs for a consistent estimator."))
+    else:
+        _add_degeneracy_figure(data, out, figs, t0)
     return figs
+
+
+def degeneracy_series(data: ResultsData) -> dict[str, tuple[FloatArray, tuple[str, ...]]]:
+    """name -> (times_s, degenerate_axes labels) of the estimators whose epochs were analysed (summary entry
+    "degenerate_epochs", or any non-empty label in the CSV), in report order."""
+    est = data.summary.get("estimators") or {}
+    out = {}
+    for n in data.names:
+        labels = data.trajectories[n].degenerate_axes
+        if labels is not None and ("degenerate_epochs" in (est.get(n) or {}) or any(labels)):
+            out[n] = (data.trajectories[n].times_s, labels)
+    return out
+
+
+def _add_degeneracy_figure(data: ResultsData, out: Path, figs: list[FigureInfo], t0: float) -> None:
+    series = degeneracy_series(data)
+    if not series:
+        return
+    p = F.plot_degeneracy(out / "degeneracy.png", series, t0=t0)
+    figs.append(FigureInfo("degeneracy", p, "Pose axes that the planes assigned in an epoch leave weakly "
+                           "constrained (eigen-analysis of the information of the point-to-plane rows at the "
+                           "estimated pose, without the motion model or the pose information; CSV column "
+                           "degenerate_axes), one row per axis and estimator; right: share of the epochs. An "
+                           "epoch without assigned points is weak in all six axes."))
 
 
 def _travel_direction_deg(tr) -> float | None:

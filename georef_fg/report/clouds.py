@@ -138,16 +138,20 @@ def read_cloud(path: str | Path) -> Cloud:
 
 
 def assign_with_poses(assigner, points_b: Sequence[FloatArray], positions_w: FloatArray, euler_rad: FloatArray,
-                      covariances: FloatArray) -> tuple[list[FloatArray], np.ndarray, np.ndarray]:
+                      covariances: FloatArray, assignments_out: list | None = None
+                      ) -> tuple[list[FloatArray], np.ndarray, np.ndarray]:
     """Re-run an Assigner (estimators.base.Assigner) at each estimated pose.
 
     points_b: K arrays (N_k,3) body m; positions_w (K,3) world m; euler_rad (K,3); covariances (K,6,6).
     Returns per-epoch assigned world points (M_k,3), the number of assigned planes (K,) and a (K,) bool
-    flag "a constraint facade was assigned" (plane_kind "constraint")."""
+    flag "a constraint facade was assigned" (plane_kind "constraint"). assignments_out: a list that receives
+    the K Assignment objects themselves (e.g. for the degeneracy analysis)."""
     pts, n_planes, constraint = [], [], []
     for k, p in enumerate(points_b):
         pose = Pose(np.asarray(positions_w[k], float), np.asarray(euler_rad[k], float))
         a = assigner.assign(np.asarray(p, float).reshape(-1, 3), pose, np.asarray(covariances[k], float))
+        if assignments_out is not None:
+            assignments_out.append(a)
         pts.append(pose.transform(a.points_b) if a.n_points else np.zeros((0, 3)))
         n_planes.append(a.n_planes)
         constraint.append("constraint" in tuple(a.plane_kind))

@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 TRAJECTORY_COLUMNS = ("time", "east", "north", "up", "omega_deg", "phi_deg", "kappa_deg", "sigma_east",
                       "sigma_north", "sigma_up", "sigma_omega_deg", "sigma_phi_deg", "sigma_kappa_deg",
                       "n_points", "n_planes")
+#: Text columns (not parsed as numbers): the weak axes per epoch (georef_fg.evaluation.degeneracy).
+TEXT_COLUMNS = frozenset({"degenerate_axes"})
 AXES = ("east", "north", "up")
 #: Order in which estimators appear in tables and legends (unknown names follow, sorted).
 ESTIMATOR_ORDER = ("pose", "lkf", "iekf", "isam2", "isam2-smoothed", "fixed-lag", "smoother")
@@ -48,7 +50,8 @@ class Trajectory:
 
     times_s (K,); xyz (K,3) project CRS m; euler_deg (K,3) (omega, phi, kappa), world frame; sigma_xyz_m (K,3);
     sigma_euler_deg (K,3); n_points, n_planes (K,) int; local (K,3) world (local ENU) m, or None without a frame;
-    extra: any further columns by name (e.g. ``constraint_active``).
+    extra: any further numeric columns by name (e.g. ``constraint_active``); degenerate_axes: K labels of the
+    weakly constrained axes per epoch ("north;kappa", "" = none), None when the file has no such column.
     """
 
     name: str
@@ -61,6 +64,7 @@ class Trajectory:
     n_planes: np.ndarray
     local: FloatArray | None = None
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+    degenerate_axes: tuple[str, ...] | None = None
 
     @property
     def epochs(self) -> int:
@@ -90,12 +94,17 @@ def read_trajectory(path: str | Path, frame=None) -> Trajectory:
     missing = [c for c in TRAJECTORY_COLUMNS if c not in header]
     if missing:
         raise DataError(f"missing columns {missing} (expected {list(TRAJECTORY_COLUMNS)})", p)
+    body = rows[1:]
+    if any(len(r) != len(header) for r in body):
+        raise DataError(f"rows with a number of values other than the header's {len(header)}", p)
+    num = [i for i, h in enumerate(header) if h not in TEXT_COLUMNS]
     try:
-        data = np.array([[float(v) if v.strip() != "" else math.nan for v in r] for r in rows[1:]],
-                        dtype=float).reshape(-1, len(header))
+        data = np.array([[float(r[i]) if r[i].strip() != "" else math.nan for i in num] for r in body],
+                        dtype=float).reshape(-1, len(num))
     except ValueError as e:
         raise DataError(f"non-numeric value ({e})", p) from None
-    col = {h: data[:, i] for i, h in enumerate(header)}
+    col = {header[i]: data[:, j] for j, i in enumerate(num)}
+    text = {h: tuple(r[i].strip() for r in body) for i, h in enumerate(header) if h in TEXT_COLUMNS}
     xyz = np.column_stack([col["east"], col["north"], col["up"]])
     local = None
     if frame is not None and len(xyz):
@@ -106,7 +115,8 @@ def read_trajectory(path: str | Path, frame=None) -> Trajectory:
         sigma_xyz_m=np.column_stack([col["sigma_east"], col["sigma_north"], col["sigma_up"]]),
         sigma_euler_deg=np.column_stack([col["sigma_omega_deg"], col["sigma_phi_deg"], col["sigma_kappa_deg"]]),
         n_points=np.nan_to_num(col["n_points"]).astype(int), n_planes=np.nan_to_num(col["n_planes"]).astype(int),
-        local=local, extra={h: col[h] for h in header if h not in TRAJECTORY_COLUMNS})
+        local=local, extra={h: col[h] for h in col if h not in TRAJECTORY_COLUMNS},
+        degenerate_axes=text.get("degenerate_axes"))
 
 
 def reference_errors(traj: Trajectory, reference, frame) -> FloatArray:

@@ -403,6 +403,62 @@ def plot_cumulative_rmse(path: str | Path, series: Mapping[str, tuple[FloatArray
     return _save(fig, path)
 
 
+# --- degeneracy: weakly constrained axes over time ----------------------------------------------------------------
+POSE_AXES = ("east", "north", "up", "omega", "phi", "kappa")
+
+
+def weak_axis_matrix(labels: Sequence[str]) -> np.ndarray:
+    """K labels "north;kappa" ("" = none) -> (6, K) bool, rows in the order POSE_AXES."""
+    sets = [set(str(lab).split(";")) if lab else set() for lab in labels]
+    return np.array([[ax in s for s in sets] for ax in POSE_AXES], dtype=bool).reshape(6, len(sets))
+
+
+def _runs(flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end (exclusive) indices of the runs of True in a (K,) bool array."""
+    d = np.diff(np.r_[0, flags.astype(np.int8), 0])
+    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+
+
+def plot_degeneracy(path: str | Path, series: Mapping[str, tuple[FloatArray, Sequence[str]]],
+                    title: str = "Weakly constrained pose axes per epoch (assigned planes only)",
+                    t0: float | None = None) -> Path:
+    """series name -> (times_s (K,), K degenerate_axes labels): one raster panel per estimator, a row per pose
+    axis (east ... kappa), filled where the epoch's assigned planes leave the axis weakly constrained; the
+    share of weak epochs per axis is written at the right."""
+    n = max(len(series), 1)
+    fig = Figure(figsize=(9.0, 1.0 + 1.35 * n), layout="constrained")
+    axs = np.atleast_1d(fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0])
+    if t0 is None:
+        t0 = min((float(np.asarray(ts)[0]) for ts, _ in series.values() if len(ts)), default=0.0)
+    for ax, (i, (name, (ts, labels))) in zip(axs, enumerate(series.items())):
+        tt = np.asarray(ts, float) - t0
+        W = weak_axis_matrix(labels)
+        dt = float(np.median(np.diff(tt))) if tt.size > 1 else 1.0
+        edges = np.r_[tt, tt[-1] + dt] if tt.size else np.zeros(1)
+        color = style(name, i)["color"]
+        for r in range(6):
+            a, b = _runs(W[r])
+            if a.size:
+                ax.broken_barh(list(zip(edges[a], edges[b] - edges[a])), (r - 0.4, 0.8), facecolors=color,
+                               linewidth=0)
+            share = 100.0 * W[r].mean() if W.shape[1] else 0.0
+            ax.text(1.005, r, f"{share:.0f} %", transform=ax.get_yaxis_transform(), fontsize=7,
+                    va="center", ha="left", color="#444444")
+        ax.set_yticks(range(6))
+        ax.set_yticklabels(POSE_AXES, fontsize=8)
+        ax.set_ylim(5.6, -0.6)
+        ax.set_ylabel(name, fontsize=9)
+        ax.grid(True, axis="x", linewidth=0.3, alpha=0.5)
+        if tt.size:
+            ax.set_xlim(edges[0], edges[-1])
+        if not W.any():
+            ax.text(0.5, 0.5, "no weakly constrained epoch", transform=ax.transAxes, ha="center", va="center",
+                    fontsize=9, color="#666666")
+    axs[-1].set_xlabel("time since first epoch [s]")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
 # --- error with +-3 sigma bands (filter vs smoother) -----------------------------------------------------------
 def plot_error_bands(path: str | Path, series: Mapping[str, tuple[FloatArray, FloatArray, FloatArray]],
                      title: str = "Position error with ±3σ bands", t0: float | None = None) -> Path:

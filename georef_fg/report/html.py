@@ -132,6 +132,30 @@ def assigned_table(summary: Mapping[str, Any], name: str) -> str:
     return f'<table id="assigned-table"><tbody>{rows}</tbody></table>'
 
 
+DEGENERACY_AXES = ("east", "north", "up", "omega", "phi", "kappa")
+
+
+def degeneracy_table(summary: Mapping[str, Any]) -> str:
+    """Epochs with weakly constrained directions per estimator: in total and per pose axis (summary.json
+    "degenerate_epochs_total", "degenerate_epochs"); "" when no estimator was analysed."""
+    est = summary.get("estimators") or {}
+    names = [n for n in order_names(est) if isinstance((est[n] or {}).get("degenerate_epochs"), Mapping)]
+    if not names:
+        return ""
+    head = "".join(f"<th>{a}</th>" for a in ("epochs", "weak epochs") + DEGENERACY_AXES)
+    rows = []
+    for n in names:
+        e = est[n]
+        cells = _cell(e.get("epochs"), f"estimators.{n}.epochs") + \
+            _cell(e.get("degenerate_epochs_total"), f"estimators.{n}.degenerate_epochs_total") + \
+            "".join(_cell(e["degenerate_epochs"].get(a), f"estimators.{n}.degenerate_epochs.{a}")
+                    for a in DEGENERACY_AXES)
+        rows.append(f'<tr data-estimator="{html.escape(n, quote=True)}"><th scope="row">{html.escape(n)}</th>'
+                    f"{cells}</tr>")
+    return (f'<table id="degeneracy-table"><thead><tr><th>estimator</th>{head}</tr></thead>'
+            f"<tbody>{''.join(rows)}</tbody></table>")
+
+
 def metrics_table(summary: Mapping[str, Any]) -> str:
     """Every further metric of every estimator (one row per estimator and key)."""
     est = summary.get("estimators") or {}
@@ -199,6 +223,8 @@ def render_html(data: ResultsData, figures: list[FigureInfo], clouds: dict[str, 
         "CCR) positions, estimate minus reference, in the project CRS axes.</p>",
         notes,
         "<h2 id=\"summary\">Summary per estimator</h2>", summary_table(s),
+        ("<h2 id=\"degeneracy\">Weakly constrained epochs (degenerate_axes)</h2>" + degeneracy_table(s))
+        if degeneracy_table(s) else "",
         ("<h2 id=\"run\">Run</h2>" + key_value_table(run_info, "run-table", "")) if run_info else "",
         "<h2 id=\"figures\">Figures</h2>", "".join(_figure_html(f) for f in figures),
         "<h2 id=\"dataset\">Dataset (cf. thesis Table 5.1)</h2>",
