@@ -63,6 +63,9 @@ class AssignmentConfig(_Frozen):
     # them by more than 2 * generalisation_allowance_m at more than this angle to the plane lie on another
     # surface (balcony slab, reveal, the ground); 90 disables the test
     max_surface_angle_deg: float = Field(20.0, gt=0, le=90)
+    # a point that passes gate and buffered polygon of two facades (e.g. parallel transverse walls closer than
+    # the gate of an uncertain prediction) is assigned to neither
+    reject_ambiguous: bool = True
     use_roofs: bool = False
     use_dtm: bool = True
     dtm_gate_m: float = Field(0.5, gt=0)

@@ -78,6 +78,8 @@ __all__ = ["PlaneAssigner", "AssignmentStats", "pose_normal_jacobian", "predicte
            "group_median", "robust_inliers", "PolygonIndex", "FacadeGrid", "MAD_SCALE_FLOOR_M",
            "surface_outliers", "attitude_sigma"]
 
+# facades whose normals are within 1 deg (and offsets within the allowance) count as the same plane
+_SAME_PLANE_COS = math.cos(math.radians(1.0))
 #: Smallest robust scale (m) of the per-plane MAD test (see module docstring, step 4).
 MAD_SCALE_FLOOR_M = 0.01
 _MAD_TO_SIGMA = 1.4826
@@ -647,6 +649,18 @@ class FacadeGrid:
         np.minimum(ij, self._gmax, out=ij)
         return (ij @ self._gstride).astype(np.int64)
 
+    def candidate_pairs(self, points_w: FloatArray) -> tuple[np.ndarray, np.ndarray]:
+        """(point (P,), facade (P,)): every facade listed for the cell of each point (N,3), for points in
+        cells listing two or more (a facade a point could keep is always listed for its cell)."""
+        c = self.cells(points_w)
+        cnt = (self.start[c + 1] - self.start[c]).astype(np.int64)
+        cnt[cnt < 2] = 0
+        total = int(cnt.sum())
+        first = np.cumsum(cnt) - cnt
+        pt = np.repeat(np.arange(c.size), cnt)
+        fac = self.cell_facades[np.arange(total) + np.repeat(self.start[c].astype(np.int64) - first, cnt)]
+        return pt, fac.astype(np.int64)
+
     def nearest(self, points_w: FloatArray) -> tuple[np.ndarray, int, int]:
         """(facade_idx (N,) -- the open3d nearest facade wherever the assigner could keep the point, -1 where it
         cannot --, points through the pair test, points sent to open3d) for finite world points (N,3)."""
@@ -723,6 +737,7 @@ class AssignmentStats:
     n_model_planes: int = 0
     n_dtm_planes: int = 0
     n_surface_rejected: int = 0  # points of model planes dropped by the surface test (step 5)
+    n_ambiguous: int = 0         # points that passed gate and polygon of a second facade too (step 2)
 
 
 class PlaneAssigner:
@@ -767,11 +782,15 @@ class PlaneAssigner:
         self._cell_cache: tuple[np.ndarray, FloatArray, FloatArray] | None = None
         self.nearest = nearest
         self._grid: FacadeGrid | None = None
+        self._cand_grid: FacadeGrid | None = None     # candidate facades per cell, for the ambiguity test
         if self._has_facades:
             # warm-up: open3d import and BVH now, not inside the first (timed) assign() call
             model.prepare_closest(self._kinds)
+            if nearest == "grid" or cfg.reject_ambiguous:
+                self._cand_grid = FacadeGrid(model, self._poly, self._kinds, cfg.max_gate_m,
+                                             cfg.polygon_buffer_m)
             if nearest == "grid":
-                self._grid = FacadeGrid(model, self._poly, self._kinds, cfg.max_gate_m, cfg.polygon_buffer_m)
+                self._grid = self._cand_grid
         self._dtm_quads = self._dtm_index() if self.dtm is not None else None
         n_cells = int(getattr(self.dtm, "n_cells", 0)) if self.dtm is not None else 0
         if 0 < n_cells <= _PREFILL_CELLS:        # warm-up: all cell planes now (~0.1 s), not in the first epochs
@@ -841,6 +860,41 @@ class PlaneAssigner:
             out[other] = np.asarray(self.dtm.cell_id(np.take(xy, other, axis=0)), dtype=np.int64)
         return out
 
+    def _ambiguous(self, pw: FloatArray, q: FloatArray, f: np.ndarray, C: FloatArray | None, E: FloatArray,
+                   mats: tuple[FloatArray, FloatArray] | None) -> np.ndarray:
+        """(K,) bool: points pw (K,3) (rotated lever arms q, kept by facade f (K,)) that another facade passes
+        the same way: |s_g| <= min(k sigma_pose + allowance, max_gate) (sigma_pose: the pose part of the
+        predicted sigma along g's normal, without sigma_LS) and the projection inside g's eroded polygon, unless
+        that facade is
+        the same plane (coincident party walls: normals within 1 deg, | |s_g| - |s_f| | <= allowance), which
+        gives the same observation (module docstring, step 2)."""
+        cfg = self.cfg
+        pt, g = self._cand_grid.candidate_pairs(pw)
+        fp = np.take(f, pt)
+        nf = np.take(self._poly.normals, fp, axis=0)
+        ng0 = np.take(self._poly.normals, g, axis=0)
+        pp0 = np.take(pw, pt, axis=0)
+        same = np.abs(np.einsum("ij,ij->i", nf, ng0)) >= _SAME_PLANE_COS
+        same &= np.abs(np.abs(np.einsum("ij,ij->i", pp0, nf) - np.take(self._poly.d, fp))
+                       - np.abs(np.einsum("ij,ij->i", pp0, ng0) - np.take(self._poly.d, g))) \
+            <= cfg.generalisation_allowance_m
+        k = np.flatnonzero((g != fp) & ~same)
+        out = np.zeros(pw.shape[0], dtype=bool)
+        if not k.size:
+            return out
+        pt, g = pt[k], g[k]
+        ng = np.take(self._poly.normals, g, axis=0)
+        pp = np.take(pw, pt, axis=0)
+        sg = np.einsum("ij,ij->i", pp, ng) - np.take(self._poly.d, g)
+        # pose part only (as the DTM gate): could the predicted pose be so wrong that the point is on g?
+        sig, _ = _sigma_from_rotated(np.take(q, pt, axis=0), ng, C, E, 0.0, mats)
+        gate = np.minimum(cfg.gate_k_sigma * sig + cfg.generalisation_allowance_m, cfg.max_gate_m)
+        k = np.flatnonzero(np.abs(sg) <= gate)
+        if k.size:
+            k = k[self._poly.inside_fast(np.take(pp, k, axis=0), g[k], cfg.polygon_buffer_m)]
+            out[pt[k]] = True
+        return out
+
     def _off_surface(self, pw: FloatArray, s: FloatArray, grp: np.ndarray, labels: np.ndarray,
                      C: FloatArray | None, E: FloatArray) -> np.ndarray:
         """(G,) bool: model planes whose points lie on another surface (module docstring, step 5).
@@ -878,7 +932,7 @@ class PlaneAssigner:
         label = np.full(M, -1, dtype=np.int64)   # plane label: facade index, or F + DTM cell rank
         s_all = np.zeros(M)                      # signed distance to the candidate plane
         srot_all = np.zeros(M)                   # orientation part of its predicted sigma
-        n_gate = n_poly = n_dtm = 0
+        n_gate = n_poly = n_dtm = n_ambiguous = 0
 
         # ---- building model ------------------------------------------------------------------------------
         if self._has_facades and M:
@@ -906,6 +960,11 @@ class PlaneAssigner:
                 ins = np.flatnonzero(self._poly.inside(pw, f, cfg.polygon_buffer_m))
             cand, f, s, srot = cand[ins], f[ins], s[ins], srot[ins]
             n_poly = int(cand.size)
+            if cfg.reject_ambiguous and cand.size and self._cand_grid is not None:
+                amb = self._ambiguous(np.take(Pw, cand, axis=0), np.take(Q, cand, axis=0), f, C, E, mats)
+                n_ambiguous = int(amb.sum())
+                ok = np.flatnonzero(~amb)
+                cand, f, s, srot = cand[ok], f[ok], s[ok], srot[ok]
             label[cand] = f
             s_all[cand] = s
             srot_all[cand] = srot
@@ -976,7 +1035,7 @@ class PlaneAssigner:
             pidx = (np.cumsum(big) - 1)[grp]
         if sel.size == 0:
             stats = AssignmentStats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small,
-                                    n_surface_rejected=n_surface)
+                                    n_surface_rejected=n_surface, n_ambiguous=n_ambiguous)
             self.last_stats = stats
             return Assignment(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
                               np.zeros(0, dtype=int), (), (), n_rejected=N), stats
@@ -1003,6 +1062,6 @@ class PlaneAssigner:
                          n_rejected=int(N - sel.size))
         stats = AssignmentStats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small,
                                 n_assigned_model, int(sel.size) - n_assigned_model,
-                                int(is_model.sum()), int((~is_model).sum()), n_surface)
+                                int(is_model.sum()), int((~is_model).sum()), n_surface, n_ambiguous)
         self.last_stats = stats
         return asg, stats
