@@ -17,7 +17,7 @@ from georef_fg.conventions import Pose
 from georef_fg.objectspace.assignment import PlaneAssigner, attitude_sigma, surface_outliers
 from georef_fg.objectspace.building import build_model
 
-from test_assignment import POSE0, SMALL_COV, box_facades, to_body
+from test_assignment import POSE0, SMALL_COV, X1, box_facades, to_body
 
 CANYON = MeasurementNoise(sigma_ls_model_m=0.20, sigma_ls_dtm_m=0.30)
 U = np.array([[0.0, 1.0, 0.0]])    # in-plane basis of a wall with normal +x
@@ -112,3 +112,51 @@ def test_assigner_surface_test_tolerates_attitude_uncertainty():
     a = PlaneAssigner(model, None, AssignmentConfig(), CANYON)
     asg = a.assign(pb, pred, cov)
     assert asg.plane_ids == ("b_w2",) and asg.n_points == len(wall)
+
+
+# ---- ambiguity: two facing walls 1.15 m apart (a transverse wall and its neighbour) ----------------------------
+GAP = 1.15
+
+
+def _two_buildings():
+    return build_model(box_facades() + box_facades(x0=X1 + GAP, x1=X1 + GAP + 10.0, bid="c"))
+
+
+def _east_wall_points():
+    """A vertical profile on b's east wall x = 20 (y 4 -> 6, z 3 -> 7), exactly on it."""
+    q = np.linspace(0.0, 1.0, 12)
+    return np.column_stack([np.full(q.size, X1), 4.0 + 2.0 * q, 3.0 + 4.0 * q])
+
+
+def test_ambiguous_between_facing_walls_depends_on_pose_sigma():
+    model = _two_buildings()
+    pw = _east_wall_points()
+    truth = POSE0
+    pb = to_body(truth, pw)
+    pred = Pose(truth.t + np.array([0.9, 0.0, 0.0]), truth.theta)   # 0.9 m off towards c: 0.25 m from c_w3
+    wide = np.diag([0.44**2] * 3 + [np.radians(0.2) ** 2] * 3)
+    # pose sigma 0.44 m: both walls are within k sigma_pose + allowance (>= 1 m cap): neither is trusted
+    a = PlaneAssigner(model, None, AssignmentConfig(), CANYON)
+    asg = a.assign(pb, pred, wide)
+    assert asg.n_points == 0 and a.last_stats.n_ambiguous == len(pw)
+    # without the test the points go to the wrong wall (0.25 m away), which locks the estimate 1.15 m off
+    off = PlaneAssigner(model, None, AssignmentConfig(reject_ambiguous=False), CANYON).assign(pb, pred, wide)
+    assert off.plane_ids == ("c_w3",) and off.n_points == len(pw)
+    # a confident prediction at the truth: c_w3 is 1.15 m away (beyond 3 * 0.02 + 0.15): b_w1 keeps them
+    ok = a.assign(pb, truth, SMALL_COV)
+    assert ok.plane_ids == ("b_w1",) and ok.n_points == len(pw) and a.last_stats.n_ambiguous == 0
+
+
+def test_ambiguity_rival_gate_closed_form():
+    """Rival gate = min(k * sigma_pose + allowance, max_gate), sigma_pose the x-sigma (the walls' normals are +-x):
+    a prediction 0.60 m off puts the points 0.55 m from c_w3 (nearest, kept) and 0.60 m from the rival b_w1;
+    ambiguous iff 3 sigma_x + 0.15 >= 0.60."""
+    model = _two_buildings()
+    pw = _east_wall_points()
+    pb = to_body(POSE0, pw)
+    pred = Pose(POSE0.t + np.array([0.60, 0.0, 0.0]), POSE0.theta)
+    a = PlaneAssigner(model, None, AssignmentConfig(), CANYON)
+    for sx, expected in ((0.14, 0), (0.16, len(pw))):             # 3 * 0.14 + 0.15 = 0.57; 3 * 0.16 + 0.15 = 0.63
+        cov = np.diag([sx**2, 1e-8, 1e-8, 1e-12, 1e-12, 1e-12])
+        a.assign(pb, pred, cov)
+        assert a.last_stats.n_ambiguous == expected

@@ -33,6 +33,14 @@ and over the assigned planes to name them):
    (u horizontal along walls, v = n x u), over all (point, edge of its facade) pairs at once; for convex
    facades without holes (most walls) the grid path uses the equivalent test min_k (w_k.p - c_k) >= buffer
    over the facade's inward edge half-planes (`PolygonIndex.inside_fast`).
+   **Ambiguity** (`reject_ambiguous`): a point is dropped if a second facade g (any facade listed for its
+   `FacadeGrid` cell) passes too: |s_g| <= min(gate_k_sigma * sigma_pose,g + generalisation_allowance_m,
+   max_gate_m) with sigma_pose,g the pose part of the predicted sigma along n_g (no sigma_LS: the question is
+   whether the *pose* could be so wrong that the point lies on g), and the projection inside g's eroded
+   polygon. Example: a transverse wall and a jutty side wall 1.15 m behind it; with the start's 0.5 m sigma
+   both pass, and taking the nearer one locks the estimate a wall-distance off along the street with a
+   centimetre sigma. Coincident facades (party walls modelled twice: normals within 1 deg, same plane within
+   the allowance) give the same observation and do not count.
 3. **DTM.** Points not taken by a facade go to their DTM cell (`DTM.cell_id`, a 1 m grid, each cell the
    least-squares plane of its four nodes, `DTM.cell_planes`) if
        |s_i| <= min(max(dtm_gate_m, gate_k_sigma * sigma_pose_i), max_gate_m)
@@ -50,7 +58,18 @@ and over the assigned planes to name them):
    carries the attitude information. A translation error shifts a whole plane and needs no allowance. A
    linear trend across a plane (roughly uniform spread) is never cut for mad_k >= 2 (a uniform
    distribution's 1.4826 MAD is 0.74 of its half-width).
-5. **Minimum support.** Planes with fewer than min_points_per_plane (model) / min_dtm_points_per_cell (DTM)
+5. **Surface test** (model planes; `max_surface_angle_deg`, 90 = off). The points of one plane must lie on
+   a surface parallel to it: per plane the signed distances are regressed on the in-plane coordinates along
+   the principal axes of the points' spread (axes with sigma_k >= voxel/4); the plane is dropped if along some
+   axis both the slope exceeds tan(max_surface_angle_deg) and the trend across the points, |slope| * 2 sqrt(3)
+   sigma_k, exceeds 2 * generalisation_allowance_m (a real facade stays within +-allowance of the model),
+   each widened by what a rotation of the prediction by gate_k_sigma * sigma_att can cause. A profile across
+   a balcony slab, window sill or the ground in front of a transverse wall passes gate (sigma_LS = 20 cm in
+   the canyon: 75 cm), polygon and MAD test (a uniform spread), but its distances grow along the profile
+   (0 -> 0.7 m at 45 deg): its mean (~0.3 m) is a bias along the wall's normal, and on a transverse wall
+   that is along the street, where these few points are nearly all the information. Window-reveal steps
+   (15 cm) and tilted walls (small angles) are kept.
+6. **Minimum support.** Planes with fewer than min_points_per_plane (model) / min_dtm_points_per_cell (DTM)
    surviving points are dropped: a handful of points cannot tell a plane from clutter and adds little.
 
 Output (`estimators.base.Assignment`): points grouped by plane (model facades by facade index, then DTM cells
@@ -865,18 +884,18 @@ class PlaneAssigner:
         """(K,) bool: points pw (K,3) (rotated lever arms q, kept by facade f (K,)) that another facade passes
         the same way: |s_g| <= min(k sigma_pose + allowance, max_gate) (sigma_pose: the pose part of the
         predicted sigma along g's normal, without sigma_LS) and the projection inside g's eroded polygon, unless
-        that facade is
-        the same plane (coincident party walls: normals within 1 deg, | |s_g| - |s_f| | <= allowance), which
-        gives the same observation (module docstring, step 2)."""
+        g is the same plane (coincident party walls: normals parallel or antiparallel within 1 deg and
+        |s_f - sign(n_f.n_g) s_g| <= allowance), which gives the same observation (module docstring, step 2)."""
         cfg = self.cfg
         pt, g = self._cand_grid.candidate_pairs(pw)
         fp = np.take(f, pt)
         nf = np.take(self._poly.normals, fp, axis=0)
         ng0 = np.take(self._poly.normals, g, axis=0)
         pp0 = np.take(pw, pt, axis=0)
-        same = np.abs(np.einsum("ij,ij->i", nf, ng0)) >= _SAME_PLANE_COS
-        same &= np.abs(np.abs(np.einsum("ij,ij->i", pp0, nf) - np.take(self._poly.d, fp))
-                       - np.abs(np.einsum("ij,ij->i", pp0, ng0) - np.take(self._poly.d, g))) \
+        cos = np.einsum("ij,ij->i", nf, ng0)
+        same = np.abs(cos) >= _SAME_PLANE_COS
+        same &= np.abs(np.einsum("ij,ij->i", pp0, nf) - np.take(self._poly.d, fp)
+                       - np.sign(cos) * (np.einsum("ij,ij->i", pp0, ng0) - np.take(self._poly.d, g))) \
             <= cfg.generalisation_allowance_m
         k = np.flatnonzero((g != fp) & ~same)
         out = np.zeros(pw.shape[0], dtype=bool)
