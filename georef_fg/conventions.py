@@ -100,6 +100,62 @@ def world_angular_rate_matrix(theta: ArrayLike) -> FloatArray:
     return np.column_stack([ex, ey, ez])
 
 
+# quaternions: Hamilton convention, scalar last (x, y, z, w) as in TUM files, w >= 0
+def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
+    """(N,3,3) or (3,3) rotation matrices -> (N,4)/(4,) unit quaternions (x, y, z, w), w >= 0."""
+    M = np.asarray(R, dtype=float)
+    single = M.ndim == 2
+    M = M.reshape(-1, 3, 3)
+    tr = np.trace(M, axis1=1, axis2=2)
+    cand = np.stack([tr, M[:, 0, 0], M[:, 1, 1], M[:, 2, 2]], axis=1)
+    k = np.argmax(cand, axis=1)
+    q = np.empty((len(M), 4))
+    for case in range(4):
+        s = k == case
+        if not s.any():
+            continue
+        m = M[s]
+        if case == 0:
+            r = np.sqrt(1.0 + tr[s]) * 2
+            q[s] = np.column_stack([(m[:, 2, 1] - m[:, 1, 2]) / r, (m[:, 0, 2] - m[:, 2, 0]) / r,
+                                    (m[:, 1, 0] - m[:, 0, 1]) / r, 0.25 * r])
+        elif case == 1:
+            r = np.sqrt(1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2]) * 2
+            q[s] = np.column_stack([0.25 * r, (m[:, 0, 1] + m[:, 1, 0]) / r, (m[:, 0, 2] + m[:, 2, 0]) / r,
+                                    (m[:, 2, 1] - m[:, 1, 2]) / r])
+        elif case == 2:
+            r = np.sqrt(1.0 + m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2]) * 2
+            q[s] = np.column_stack([(m[:, 0, 1] + m[:, 1, 0]) / r, 0.25 * r, (m[:, 1, 2] + m[:, 2, 1]) / r,
+                                    (m[:, 0, 2] - m[:, 2, 0]) / r])
+        else:
+            r = np.sqrt(1.0 + m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1]) * 2
+            q[s] = np.column_stack([(m[:, 0, 2] + m[:, 2, 0]) / r, (m[:, 1, 2] + m[:, 2, 1]) / r, 0.25 * r,
+                                    (m[:, 1, 0] - m[:, 0, 1]) / r])
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, 3] < 0, -1.0, 1.0)[:, None]
+    return q[0] if single else q
+
+
+def quaternion_to_matrix(q: ArrayLike) -> FloatArray:
+    """(N,4)/(4,) quaternions (x, y, z, w), normalised here -> (N,3,3)/(3,3)."""
+    Q = np.asarray(q, dtype=float)
+    single = Q.ndim == 1
+    Q = Q.reshape(-1, 4)
+    Q = Q / np.linalg.norm(Q, axis=1, keepdims=True)
+    x, y, z, w = Q.T
+    R = np.empty((len(Q), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R[0] if single else R
+
+
 def orthonormalize(R: ArrayLike) -> FloatArray:
     """Closest rotation matrix (SVD, det +1). gtsam.Rot3 from a non-orthonormal matrix crashes: use this first."""
     U, _, Vt = np.linalg.svd(np.asarray(R, dtype=float))

@@ -6,7 +6,8 @@ import pytest
 
 from georef_fg.conventions import euler_to_matrix, orthonormalize
 from georef_fg.errors import DataError
-from georef_fg.io.trajectory import (matrix_to_quaternion, quaternion_to_matrix, read_trajectory_csv, read_tum,
+from georef_fg.conventions import matrix_to_quaternion, quaternion_to_matrix
+from georef_fg.io.trajectory import (read_trajectory_csv, read_tum,
                                      write_trajectory_csv, write_tum)
 
 

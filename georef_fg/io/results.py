@@ -32,7 +32,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from georef_fg.conventions import FloatArray, euler_to_matrix, matrix_to_euler
+from georef_fg.conventions import (FloatArray, euler_to_matrix, matrix_to_euler, matrix_to_quaternion,
+                                  quaternion_to_matrix)
 from georef_fg.errors import DataError
 
 TRAJECTORY_COLUMNS = ("time", "east", "north", "up", "omega_deg", "phi_deg", "kappa_deg",
@@ -205,48 +206,6 @@ def read_trajectory_csv(path: str | Path) -> TrajectoryTable:
 
 
 # ------------------------------------------------------------------------------------------------------- TUM
-def matrix_to_quaternion(R: FloatArray) -> FloatArray:
-    """(N,3,3) rotation matrices -> (N,4) unit quaternions (qx, qy, qz, qw), Hamilton, qw >= 0."""
-    M = np.asarray(R, dtype=float).reshape(-1, 3, 3)
-    q = np.empty((M.shape[0], 4))
-    for i, m in enumerate(M):  # Shepperd's method: numerically safe branch per matrix (K is small)
-        tr = np.trace(m)
-        if tr > 0:
-            s = 2.0 * math.sqrt(tr + 1.0)
-            w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
-        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-            s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-            w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
-        elif m[1, 1] > m[2, 2]:
-            s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-            w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
-        else:
-            s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-            w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
-        v = np.array([x, y, z, w])
-        v /= np.linalg.norm(v)
-        q[i] = -v if v[3] < 0 else v
-    return q
-
-
-def quaternion_to_matrix(q: FloatArray) -> FloatArray:
-    """(N,4) (qx, qy, qz, qw) -> (N,3,3)."""
-    Q = np.asarray(q, dtype=float).reshape(-1, 4)
-    Q = Q / np.linalg.norm(Q, axis=1, keepdims=True)
-    x, y, z, w = Q.T
-    R = np.empty((Q.shape[0], 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - z * w)
-    R[:, 0, 2] = 2 * (x * z + y * w)
-    R[:, 1, 0] = 2 * (x * y + z * w)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - x * w)
-    R[:, 2, 0] = 2 * (x * z - y * w)
-    R[:, 2, 1] = 2 * (y * z + x * w)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
 def format_tum(table: TrajectoryTable) -> str:
     """TUM text: one line `t tx ty tz qx qy qz qw` per pose, no header."""
     q = matrix_to_quaternion(euler_to_matrix(np.radians(table.euler_deg).reshape(-1, 3)))

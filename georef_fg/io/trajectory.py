@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
-from georef_fg.conventions import FloatArray, euler_to_matrix, matrix_to_euler
+from georef_fg.conventions import (FloatArray, euler_to_matrix, matrix_to_euler, matrix_to_quaternion,
+                                  quaternion_to_matrix)
 from georef_fg.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -135,62 +136,6 @@ def read_trajectory_csv(path: str | Path) -> Trajectory:
     return Trajectory(times, P, A, sig, extra)
 
 
-# ---------------------------------------------------------------------------------------------------------
-# quaternions (Hamilton, scalar last in files)
-# ---------------------------------------------------------------------------------------------------------
-def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
-    """(N,3,3) or (3,3) rotation matrices -> (N,4)/(4,) unit quaternions (x, y, z, w), w >= 0."""
-    M = np.asarray(R, dtype=float)
-    single = M.ndim == 2
-    M = M.reshape(-1, 3, 3)
-    tr = np.trace(M, axis1=1, axis2=2)
-    cand = np.stack([tr, M[:, 0, 0], M[:, 1, 1], M[:, 2, 2]], axis=1)
-    k = np.argmax(cand, axis=1)
-    q = np.empty((len(M), 4))
-    for case in range(4):
-        s = k == case
-        if not s.any():
-            continue
-        m = M[s]
-        if case == 0:
-            r = np.sqrt(1.0 + tr[s]) * 2
-            q[s] = np.column_stack([(m[:, 2, 1] - m[:, 1, 2]) / r, (m[:, 0, 2] - m[:, 2, 0]) / r,
-                                    (m[:, 1, 0] - m[:, 0, 1]) / r, 0.25 * r])
-        elif case == 1:
-            r = np.sqrt(1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2]) * 2
-            q[s] = np.column_stack([0.25 * r, (m[:, 0, 1] + m[:, 1, 0]) / r, (m[:, 0, 2] + m[:, 2, 0]) / r,
-                                    (m[:, 2, 1] - m[:, 1, 2]) / r])
-        elif case == 2:
-            r = np.sqrt(1.0 + m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2]) * 2
-            q[s] = np.column_stack([(m[:, 0, 1] + m[:, 1, 0]) / r, 0.25 * r, (m[:, 1, 2] + m[:, 2, 1]) / r,
-                                    (m[:, 0, 2] - m[:, 2, 0]) / r])
-        else:
-            r = np.sqrt(1.0 + m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1]) * 2
-            q[s] = np.column_stack([(m[:, 0, 2] + m[:, 2, 0]) / r, (m[:, 1, 2] + m[:, 2, 1]) / r, 0.25 * r,
-                                    (m[:, 1, 0] - m[:, 0, 1]) / r])
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q *= np.where(q[:, 3] < 0, -1.0, 1.0)[:, None]
-    return q[0] if single else q
-
-
-def quaternion_to_matrix(q: ArrayLike) -> FloatArray:
-    """(N,4)/(4,) quaternions (x, y, z, w), normalised here -> (N,3,3)/(3,3)."""
-    Q = np.asarray(q, dtype=float)
-    single = Q.ndim == 1
-    Q = Q.reshape(-1, 4)
-    Q = Q / np.linalg.norm(Q, axis=1, keepdims=True)
-    x, y, z, w = Q.T
-    R = np.empty((len(Q), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - z * w)
-    R[:, 0, 2] = 2 * (x * z + y * w)
-    R[:, 1, 0] = 2 * (x * y + z * w)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - x * w)
-    R[:, 2, 0] = 2 * (x * z - y * w)
-    R[:, 2, 1] = 2 * (y * z + x * w)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R[0] if single else R
 
 
 def write_tum(path: str | Path, times_s: ArrayLike, t: ArrayLike, theta: ArrayLike) -> Path:
@@ -238,5 +183,5 @@ def read_tum(path: str | Path) -> Trajectory:
     return Trajectory(D[:, 0], D[:, 1:4], theta.reshape(-1, 3))
 
 
-__all__ = ["POSE_COLUMNS", "SIGMA_COLUMNS", "Trajectory", "matrix_to_quaternion", "quaternion_to_matrix",
+__all__ = ["POSE_COLUMNS", "SIGMA_COLUMNS", "Trajectory", 
            "read_trajectory_csv", "read_tum", "write_trajectory_csv", "write_tum"]
