@@ -10,8 +10,9 @@ from georef_fg.conventions import Plane
 from georef_fg.estimators.graph.builder import fit_plane
 from georef_fg.estimators.graph.factors import plane_from_value
 from georef_fg.estimators.isam2_filter import ISAM2Filter
+from georef_fg.estimators.fixed_lag import FixedLagSmoother
 from georef_fg.estimators.smoother import BatchSmoother
-from test_graph_synthetic import BOX_PLANES, make_config, make_ctx, make_scene
+from test_graph_synthetic import BOX_PLANES, Scene, make_config, make_ctx, make_scene
 
 PLANES = BOX_PLANES[:2] + (("wall_n", BOX_PLANES[2][1], "constraint"),) + BOX_PLANES[3:]
 
@@ -44,3 +45,24 @@ def test_constraint_plane_estimated_and_vertical(estimator):
         assert abs(pl.n[2]) < 1e-5                            # verticality (near-perfect measurement rows)
         assert np.degrees(np.arccos(min(1.0, pl.n @ np.array([0.0, 1.0, 0.0])))) < 0.2
         assert pl.d == pytest.approx(15.0, abs=0.02)
+
+
+@pytest.mark.parametrize("estimator", [ISAM2Filter, BatchSmoother, FixedLagSmoother])
+def test_constraint_plane_survives_a_gap_in_its_observation(estimator):
+    """A constraint facade seen, then out of view for longer than every window (1.6 s > fixed_lag_s and
+    >> the filter's 1.5-epoch window), then seen again: its plane state must still exist (as in the IEKF,
+    whose plane states stay for the whole run). Regression: the windowed backend marginalised P(c) and
+    failed with "timestamp supplied for key 'p0', but no value exists" when the facade came back."""
+    K = 40
+    seen = make_scene(K=K, sigma_points=0.01, planes=PLANES, seed=3)
+    unseen = make_scene(K=K, sigma_points=0.01, planes=tuple(p for p in PLANES if p[0] != "wall_n"), seed=4)
+    gap = range(10, 26)
+    epochs = [unseen.epochs[k] if k in gap else seen.epochs[k] for k in range(K)]
+    assigner = seen.assigner
+    assigner.table.update(unseen.assigner.table)
+    scene = Scene(epochs, seen.truth_t, seen.truth_theta, assigner, seen.dt)
+    cfg = make_config().model_copy(update={"constraints": ConstraintConfig(facades=("wall_n",))})
+    res = estimator().run(scene.epochs, make_ctx(scene, cfg))
+    assert res.complete and res.epochs == K
+    err = np.linalg.norm(res.positions - scene.truth_t, axis=1)
+    assert err.max() < 0.05

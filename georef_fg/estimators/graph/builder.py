@@ -143,6 +143,11 @@ class GraphBuilder:
     def is_constraint(self, plane_id: str, kind: str) -> bool:
         return kind == "constraint" or plane_id in self.constraint_ids
 
+    def plane_keys_in_graph(self) -> list[int]:
+        """Keys P(c) of every constraint-facade plane added to the graph so far (the IEKF keeps these states
+        for the whole run, so a windowed backend must keep them too)."""
+        return [self.planes.key(pid) for pid in sorted(self._planes_in_graph)]
+
     def epoch_factors(self, k: int, epoch: Epoch, asg: Assignment, pose_guess: gtsam.Pose3
                       ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """Factors of epoch k on X(k) (points, pose information) and on (X(k), P(c)) / P(c) for constraint

@@ -155,9 +155,8 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
                     if record_leaving:
                         out.leaving[j] = pose_and_cov(be.pose(X(j)), be.marginal(X(j)))
                 stamps = {X(k): tk, V(k): tk}
-                for pid in asg.plane_ids:                          # planes stay while they are observed
-                    if pid in b.planes:
-                        stamps[b.planes.key(pid)] = tk
+                for kp in b.plane_keys_in_graph():                  # plane states stay for the whole run,
+                    stamps[kp] = tk                                 # as in the IEKF (also while unobserved)
             stage = "update"
             be.update(g, vals, stamps)
             est, n_upd = _iterate(be, k, pose_p, gcfg)
