@@ -139,3 +139,16 @@ def test_covariances_round_trip_and_listing(tmp_path):
     for n in ("lkf", "isam2-smoothed"):
         (tmp_path / f"trajectory_{n}.csv").write_text("x")
     assert rio.list_trajectories(tmp_path) == ["isam2-smoothed", "lkf"]
+
+
+def test_atomic_write_honours_the_umask(tmp_path):
+    """mkstemp creates 0600 files; results must get the ordinary permissions (0666 & ~umask)."""
+    import os
+    import stat
+
+    from georef_fg.io.results import atomic_write_text
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    p = atomic_write_text(tmp_path / "x.json", "{}")
+    assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~mask
