@@ -35,6 +35,8 @@ from georef_fg.config import EstimationConfig
 from georef_fg.conventions import FloatArray, Pose, euler_rate_jacobians, euler_to_matrix
 from georef_fg.errors import ConfigError, EstimationError
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult, ProgressCallback
+from georef_fg._numba import use_kernels
+from georef_fg.estimators import iekf_kernels as _k
 from georef_fg.estimators.state import (KINEMATIC_DIM, PLANE_DIM, StateLayout, SystemModel, effective_dt, grow,
                                         initial_covariance, initial_state, wrap_fast)
 
@@ -49,6 +51,9 @@ MIN_PLANE_INIT_ASPECT = 3.0
 #: iterations and tolerance of the nonlinear constraint projection
 _PROJ_MAX_ITER = 20
 _PROJ_TOL = 1e-13
+#: Default of IEKF(kernels=None): accumulate the fixed-plane normal equations with the numba kernel
+#: (iekf_kernels) when numba is importable; False selects the numpy reference path (E^T E).
+USE_KERNELS = True
 
 
 # ------------------------------------------------------------------------------------------ measurement rows
@@ -108,6 +113,14 @@ class _FixedRows:
     """
 
     __slots__ = ("sw", "np9w", "offw", "E", "n")
+
+    def normal_equations(self, t: FloatArray, M9: FloatArray, kernels: bool) -> FloatArray:
+        """E^T E (7, 7) of the whitened rows at (t, theta): by the numba kernel or by numpy (reference)."""
+        if kernels and self.n:
+            return _k.fixed_normal_equations(self.np9w, self.E, self.offw, np.ascontiguousarray(t, dtype=float),
+                                             M9)
+        E = self.whitened(t, M9)
+        return E.T @ E
 
     def __init__(self, points_b: FloatArray, normals: FloatArray, offsets: FloatArray, sigma: FloatArray):
         self.sw = 1.0 / sigma
@@ -344,9 +357,10 @@ def _chol(P: FloatArray) -> FloatArray:
 class _Run:
     """The state of one IEKF run (one object per run() call)."""
 
-    def __init__(self, ctx: EstimationContext) -> None:
+    def __init__(self, ctx: EstimationContext, kernels: bool | None = None) -> None:
         cfg: EstimationConfig = ctx.config
         self.ctx, self.cfg = ctx, cfg
+        self.kernels = use_kernels(USE_KERNELS if kernels is None else kernels)
         self.layout = StateLayout()
         self.system = SystemModel(cfg.process, ctx.dt_s)
         self.x = initial_state(self.layout, ctx.initial)
@@ -517,8 +531,7 @@ class _Run:
             if have_fixed or have_planes_rows:
                 M9 = rotation_jacobian9(xm[lay.rot])
                 if have_fixed:
-                    E = fixed.whitened(xm[lay.pos], M9)
-                    JJ7 = E.T @ E
+                    JJ7 = fixed.normal_equations(xm[lay.pos], M9, self.kernels)
                     JJ[:6, :6] += JJ7[:6, :6]
                     JJ[:6, no] += JJ7[:6, 6]
                 if have_planes_rows:
@@ -587,6 +600,13 @@ class IEKF:
 
     name = "iekf"
 
+    def __init__(self, kernels: bool | None = None) -> None:
+        """kernels: numba kernel for the normal equations (None: module default USE_KERNELS, if numba is
+        importable); compiled / loaded from the cache here, not inside the timed run()."""
+        self.kernels = kernels
+        if use_kernels(USE_KERNELS if kernels is None else kernels):
+            _k.warm_up()
+
     def run(self, epochs: Sequence[Epoch], ctx: EstimationContext,
             progress: ProgressCallback | None = None) -> EstimationResult:
         """Filter the epochs in order; progress(1) is called after each epoch (tqdm.update style)."""
@@ -603,7 +623,7 @@ class IEKF:
         rejected = np.zeros(K, dtype=int)
         plane_ids: list[frozenset[str]] = []
         start = time.perf_counter()
-        run = _Run(ctx)
+        run = _Run(ctx, self.kernels)
         lay = run.layout
         for k, ep in enumerate(epochs):
             try:

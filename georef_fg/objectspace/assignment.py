@@ -72,6 +72,10 @@ and over the assigned planes to name them):
 6. **Minimum support.** Planes with fewer than min_points_per_plane (model) / min_dtm_points_per_cell (DTM)
    surviving points are dropped: a handful of points cannot tell a plane from clutter and adds little.
 
+Speed: with numba installed the per-point loops run in `assignment_kernels` (one pass over the points per step
+instead of ~250 numpy calls per assign()); the numpy code in this module stays the reference
+(`PlaneAssigner(kernels=False)`, module flag USE_KERNELS, environment GEOREF_FG_NO_NUMBA=1).
+
 Output (`estimators.base.Assignment`): points grouped by plane (model facades by facade index, then DTM cells
 by cell id; within a plane the input order), plane_kind "model" / "dtm" / "constraint" (facade ids listed in
 `constraint_facades`: their model plane is used only for this assignment), sigma_m = sigma_LS of the class
@@ -90,6 +94,8 @@ from georef_fg.config import AssignmentConfig, MeasurementNoise
 from georef_fg.conventions import FloatArray, Pose, world_angular_rate_matrix
 from georef_fg.errors import ConfigError
 from georef_fg.estimators.base import Assignment
+from georef_fg._numba import use_kernels
+from georef_fg.objectspace import assignment_kernels as _k
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +112,10 @@ _MAD_TO_SIGMA = 1.4826
 _MAX_CACHED_CELLS = 4_000_000
 # ... and DTMs up to this many cells get all of them computed in the constructor.
 _PREFILL_CELLS = 250_000
+#: Default of PlaneAssigner(kernels=None): run the numba kernels (assignment_kernels) when numba is importable;
+#: False selects the numpy reference path everywhere.
+USE_KERNELS = True
+_EYE6 = np.eye(6)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -771,10 +781,16 @@ class PlaneAssigner:
     grid, `last_stats.n_model_gate` counts only points within reach (max_gate_m) of a facade; the reference
     also counts points far beyond a facade's edge that lie near its plane (they fail the polygon test either
     way, so n_model_polygon and everything after it agree).
+    kernels: run the per-point hot paths (nearest facade from the grid, gate + polygon test, ambiguity test,
+    DTM step, grouping + robust test, surface test) in the numba kernels of `assignment_kernels` (None: the
+    module default USE_KERNELS, if numba is importable; False: the numpy code here, the reference). Both give
+    the same assignment (tests/test_assignment_kernels.py); the kernels are compiled / loaded from the cache in
+    the constructor.
     """
 
     def __init__(self, model: Any, dtm: Any | None, cfg: AssignmentConfig, noise: MeasurementNoise,
-                 constraint_facades: tuple[str, ...] = (), *, nearest: str = "grid") -> None:
+                 constraint_facades: tuple[str, ...] = (), *, nearest: str = "grid",
+                 kernels: bool | None = None) -> None:
         if nearest not in ("grid", "open3d"):
             raise ValueError(f"nearest must be 'grid' or 'open3d', got {nearest!r}")
         self.model = model
@@ -810,6 +826,19 @@ class PlaneAssigner:
                                              cfg.polygon_buffer_m)
             if nearest == "grid":
                 self._grid = self._cand_grid
+        self._kernels = use_kernels(USE_KERNELS if kernels is None else kernels)
+        if self._kernels:                        # warm-up: JIT compile / cache load now, not in assign()
+            _k.warm_up()
+            pl = self._poly
+            self._conv_u8 = np.ascontiguousarray(pl.convex, dtype=np.bool_)
+            self._poly_args = (pl.origin, pl.u, pl.v, np.ascontiguousarray(pl.edge_start, dtype=np.int64),
+                               pl._ax, pl._ay, pl._bx, pl._by)
+            cg = self._cand_grid
+            if cg is not None:                   # the dtypes warm_up compiled for
+                self._special_b = np.ascontiguousarray(cg.special, dtype=np.bool_)
+                self._gsingle = np.ascontiguousarray(cg.single, dtype=np.int32)
+                self._gstart = np.ascontiguousarray(cg.start, dtype=np.int32)
+                self._gfac = np.ascontiguousarray(cg.cell_facades, dtype=np.int64)
         self._dtm_quads = self._dtm_index() if self.dtm is not None else None
         n_cells = int(getattr(self.dtm, "n_cells", 0)) if self.dtm is not None else 0
         if 0 < n_cells <= _PREFILL_CELLS:        # warm-up: all cell planes now (~0.1 s), not in the first epochs
@@ -819,6 +848,64 @@ class PlaneAssigner:
     def from_config(cls, model: Any, dtm: Any | None, config: Any) -> "PlaneAssigner":
         """From an EstimationConfig: its assignment thresholds, measurement noise and constraint facades."""
         return cls(model, dtm, config.assignment, config.measurement, tuple(config.constraints.facades))
+
+    def _model_stage_kernel(self, Pw: FloatArray, Q: FloatArray, fi: np.ndarray, C: FloatArray | None,
+                            E: FloatArray) -> tuple[np.ndarray, np.ndarray, FloatArray, FloatArray, int]:
+        """Gate + polygon test of the model stage by `assignment_kernels.model_stage` (same decisions as the
+        numpy path): (cand (C,) point indices, their facades f, signed distances s m, sigma_rot m, n_gate)."""
+        cfg, poly = self.cfg, self._poly
+        cand, s, srot, n_gate = _k.model_stage(
+            Pw, Q, np.ascontiguousarray(fi, dtype=np.int64), poly.normals, poly.d,
+            _EYE6 if C is None else C, E, C is not None,
+            float(self.noise.sigma_ls_model_m), float(cfg.gate_k_sigma), float(cfg.generalisation_allowance_m),
+            float(cfg.max_gate_m), poly.half_w, poly.half_c, self._conv_u8, float(cfg.polygon_buffer_m),
+            *self._poly_args)
+        return cand, fi[cand].astype(np.int64, copy=False), s, srot, int(n_gate)
+
+    def _dtm_stage_kernel(self, Pw: FloatArray, Q: FloatArray, label: np.ndarray, s_all: FloatArray,
+                          srot_all: FloatArray, C: FloatArray | None, E: FloatArray, F: int) -> int:
+        """The DTM step (module docstring, step 3) by `assignment_kernels.dtm_locate` / `dtm_gate` (all cell
+        planes cached): fills label, s_all, srot_all in place; returns the number of points taken."""
+        cfg = self.cfg
+        q = self._dtm_quads
+        if q is not None:
+            Mq, m0, dev, nx, ny, valid, _ = q
+            rest, cid, uns = _k.dtm_locate(Pw, label, Mq, m0, float(dev), int(nx), int(ny), valid)
+            if uns.size:
+                cid[uns] = np.asarray(self.dtm.cell_id(np.take(Pw[:, :2], rest[uns], axis=0)), dtype=np.int64)
+        else:
+            rest = np.flatnonzero(label < 0)
+            cid = np.asarray(self.dtm.cell_id(np.take(Pw[:, :2], rest, axis=0)), dtype=np.int64)
+        _, cn, cd = self._cell_cache
+        return int(_k.dtm_gate(Pw, Q, rest, cid, cn, cd, _EYE6 if C is None else C, E, C is not None,
+                               float(cfg.dtm_gate_m), float(cfg.gate_k_sigma), float(cfg.max_gate_m), F, label,
+                               s_all, srot_all))
+
+    def _grid_args(self, grid: "FacadeGrid") -> tuple:
+        """FacadeGrid.cells constants for the kernels: x0, y0, 1/cell, max col, max row, ncols (floats)."""
+        return (float(grid.x0), float(grid.y0), float(grid._inv_cell), float(grid._gmax[0]),
+                float(grid._gmax[1]), float(grid._gstride[1]))
+
+    def _nearest_kernel(self, Pw: FloatArray) -> np.ndarray:
+        """FacadeGrid.nearest(Pw)[0] by `assignment_kernels.grid_nearest` (+ open3d for the near-ties)."""
+        g, poly = self._grid, self._poly
+        fi, q, _ = _k.grid_nearest(Pw, *self._grid_args(g), self._gsingle, self._gstart, self._gfac, poly.normals,
+                                   poly.d, poly.half_w, poly.half_c, self._special_b, g.reach_m, g.buffer_m,
+                                   g.max_gate_m, g.ambiguity_m)
+        if q.size:
+            fi[q] = g._open3d_nearest(np.take(Pw, q, axis=0))
+        return fi
+
+    def _ambiguous_kernel(self, pw: FloatArray, q: FloatArray, f: np.ndarray, C: FloatArray | None,
+                          E: FloatArray) -> np.ndarray:
+        """_ambiguous by `assignment_kernels.ambiguous` (same decisions)."""
+        cfg, g, poly = self.cfg, self._cand_grid, self._poly
+        A, Ar = (_EYE6, E) if C is None else (C, E)
+        return _k.ambiguous(pw, q, np.ascontiguousarray(f, dtype=np.int64), *self._grid_args(g), self._gstart,
+                            self._gfac, poly.normals, poly.d, A, Ar, C is not None, float(cfg.gate_k_sigma),
+                            float(cfg.generalisation_allowance_m), float(cfg.max_gate_m), _SAME_PLANE_COS,
+                            poly.half_w, poly.half_c, self._conv_u8, *self._poly_args,
+                            float(cfg.polygon_buffer_m))
 
     def _cell_planes(self, cells: np.ndarray) -> tuple[FloatArray, FloatArray]:
         """DTM.cell_planes with a lazy per-cell cache (the DTM does not change; saves the 3x3 eigen-solves)."""
@@ -919,6 +1006,16 @@ class PlaneAssigner:
         """(G,) bool: model planes whose points lie on another surface (module docstring, step 5).
 
         pw (M,3) world points, s (M,) their signed distances, grp (M,) group index into labels (G,)."""
+        if self._kernels:
+            k = float(self.cfg.gate_k_sigma)
+            katt = k * attitude_sigma(C, E)
+            tan_max = math.tan(math.radians(min(self.cfg.max_surface_angle_deg, 89.9))) + katt
+            return _k.surface_outliers(pw, np.ascontiguousarray(s, dtype=float),
+                                       np.ascontiguousarray(grp, dtype=np.int64),
+                                       np.ascontiguousarray(labels, dtype=np.int64), len(self._facade_ids),
+                                       self._poly.u, self._poly.v, tan_max,
+                                       2.0 * self.cfg.generalisation_allowance_m, katt,
+                                       0.25 * self.cfg.voxel_size_m)
         return surface_outliers(pw, s, grp, labels, len(self._facade_ids), self._poly.u, self._poly.v,
                                 self.cfg.max_surface_angle_deg, 2.0 * self.cfg.generalisation_allowance_m,
                                 attitude_sigma(C, E), self.cfg.gate_k_sigma, 0.25 * self.cfg.voxel_size_m)
@@ -943,7 +1040,7 @@ class PlaneAssigner:
             P = P[finite]
         C = _check_cov(pose_cov)
         E = _rate_matrix(pose.theta)
-        mats = _sigma_mats(C, E) if C is not None else None
+        mats = _sigma_mats(C, E) if C is not None and not self._kernels else None
         Q = P @ pose.R.T                   # rotated lever arms R p_b
         Pw = Q + pose.t
         M = P.shape[0]
@@ -955,18 +1052,27 @@ class PlaneAssigner:
 
         # ---- building model ------------------------------------------------------------------------------
         if self._has_facades and M:
-            if self._grid is not None:
+            ins = np.zeros(0, dtype=np.int64)      # None: the kernel did gate and polygon test
+            if self._kernels and self._grid is not None:
+                fi = self._nearest_kernel(Pw)
+            elif self._grid is not None:
                 fi = self._grid.nearest(Pw)[0]
             else:
                 fi = self.model.closest_facade(Pw, kinds=self._kinds)[0]
-            cand = np.flatnonzero(fi >= 0)
-            f = np.take(fi, cand)
-            n = np.take(self._poly.normals, f, axis=0)
-            pw = np.take(Pw, cand, axis=0)
-            s = np.einsum("ij,ij->i", pw, n) - np.take(self._poly.d, f)
-            sig, srot = _sigma_from_rotated(np.take(Q, cand, axis=0), n, C, E, noise.sigma_ls_model_m, mats)
-            gate = np.minimum(cfg.gate_k_sigma * sig + cfg.generalisation_allowance_m, cfg.max_gate_m)
-            if self._grid is not None:
+            if self._kernels and self._grid is not None:
+                cand, f, s, srot, n_gate = self._model_stage_kernel(Pw, Q, fi, C, E)
+                ins = None
+            else:
+                cand = np.flatnonzero(fi >= 0)
+                f = np.take(fi, cand)
+                n = np.take(self._poly.normals, f, axis=0)
+                pw = np.take(Pw, cand, axis=0)
+                s = np.einsum("ij,ij->i", pw, n) - np.take(self._poly.d, f)
+                sig, srot = _sigma_from_rotated(np.take(Q, cand, axis=0), n, C, E, noise.sigma_ls_model_m, mats)
+                gate = np.minimum(cfg.gate_k_sigma * sig + cfg.generalisation_allowance_m, cfg.max_gate_m)
+            if ins is None:
+                pass
+            elif self._grid is not None:
                 # one selection: the half-plane test is cheap enough to run on all candidates
                 ok = np.abs(s) <= gate
                 n_gate = int(np.count_nonzero(ok))
@@ -977,10 +1083,14 @@ class PlaneAssigner:
                 cand, f, s, srot, pw = cand[g], f[g], s[g], srot[g], np.take(pw, g, axis=0)
                 n_gate = int(cand.size)
                 ins = np.flatnonzero(self._poly.inside(pw, f, cfg.polygon_buffer_m))
-            cand, f, s, srot = cand[ins], f[ins], s[ins], srot[ins]
+            if ins is not None:
+                cand, f, s, srot = cand[ins], f[ins], s[ins], srot[ins]
             n_poly = int(cand.size)
             if cfg.reject_ambiguous and cand.size and self._cand_grid is not None:
-                amb = self._ambiguous(np.take(Pw, cand, axis=0), np.take(Q, cand, axis=0), f, C, E, mats)
+                if self._kernels:
+                    amb = self._ambiguous_kernel(np.take(Pw, cand, axis=0), np.take(Q, cand, axis=0), f, C, E)
+                else:
+                    amb = self._ambiguous(np.take(Pw, cand, axis=0), np.take(Q, cand, axis=0), f, C, E, mats)
                 n_ambiguous = int(amb.sum())
                 ok = np.flatnonzero(~amb)
                 cand, f, s, srot = cand[ok], f[ok], s[ok], srot[ok]
@@ -993,7 +1103,10 @@ class PlaneAssigner:
         cell_n = np.zeros((0, 3))
         cell_d = np.zeros(0)
         direct = self.dtm is not None and 0 < int(getattr(self.dtm, "n_cells", 0)) <= _MAX_CACHED_CELLS
-        if self.dtm is not None:
+        if self.dtm is not None and self._kernels and direct and self._cell_cache is not None \
+                and self._cell_cache[0].all():
+            n_dtm = self._dtm_stage_kernel(Pw, Q, label, s_all, srot_all, C, E, F)
+        elif self.dtm is not None:
             rest = np.flatnonzero(label < 0)
             if rest.size:
                 cid = self._dtm_cell_id(np.take(Pw[:, :2], rest, axis=0))
@@ -1012,7 +1125,10 @@ class PlaneAssigner:
                 s = np.einsum("ij,ij->i", np.take(Pw, rest, axis=0), n) - np.take(cell_d, rank)
             if rest.size:
                 # pose part only: dtm_gate_m is the DTM's own tolerance (module docstring, step 3)
-                sig, srot = _sigma_from_rotated(np.take(Q, rest, axis=0), n, C, E, 0.0, mats)
+                if self._kernels and C is not None:
+                    sig, srot = _k.sigma_rows(np.take(Q, rest, axis=0), n, C, E, 0.0)
+                else:
+                    sig, srot = _sigma_from_rotated(np.take(Q, rest, axis=0), n, C, E, 0.0, mats)
                 gate = np.minimum(np.maximum(cfg.dtm_gate_m, cfg.gate_k_sigma * sig), cfg.max_gate_m)
                 g = np.flatnonzero(np.isfinite(s) & (np.abs(s) <= gate))
                 rest, rank, s, srot = rest[g], rank[g], s[g], srot[g]
@@ -1023,12 +1139,17 @@ class PlaneAssigner:
 
         # ---- robust test and minimum support per plane --------------------------------------------------------
         # points sorted by plane label (stable: input order within a plane); groups without further sorts
-        sel = np.flatnonzero(label >= 0)
-        sel = sel[np.argsort(label[sel], kind="stable")]
         n_mad = n_small = n_surface = 0
         planes = np.zeros(0, dtype=np.int64)
         pidx = np.zeros(0, dtype=np.int64)
-        if sel.size:
+        if self._kernels:                        # the same in one kernel (group_robust)
+            sel, grp, labels, n_sel = _k.group_robust(label, s_all, srot_all, float(cfg.mad_k), MAD_SCALE_FLOOR_M,
+                                                      _MAD_TO_SIGMA)
+            n_mad = int(n_sel - sel.size)
+        else:
+            sel = np.flatnonzero(label >= 0)
+            sel = sel[np.argsort(label[sel], kind="stable")]
+        if sel.size and not self._kernels:
             lab = label[sel]
             new = np.empty(lab.size, dtype=bool)
             new[0] = True
@@ -1040,7 +1161,8 @@ class PlaneAssigner:
             keep = _robust_contiguous(s_all[sel], grp, g_count, cfg.mad_k, srot_all[sel])
             n_mad = int(sel.size - keep.sum())
             sel, grp = sel[keep], grp[keep]
-            if cfg.max_surface_angle_deg < 90.0 and sel.size:
+        if sel.size:
+            if cfg.max_surface_angle_deg < 90.0:
                 ok = ~self._off_surface(np.take(Pw, sel, axis=0), s_all[sel], grp, labels, C, E)[grp]
                 n_surface = int(sel.size - ok.sum())
                 sel, grp = sel[ok], grp[ok]
