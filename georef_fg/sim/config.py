@@ -213,12 +213,38 @@ class PosesConfig(_Frozen):
     initial: InitialPoseConfig = InitialPoseConfig()
 
 
+class FaultsConfig(_Frozen):
+    """Controlled faults (issue 8): each default means "no fault", so a scenario without [simulation.faults]
+    gives byte-identical datasets. Model faults (missing building, moved/tilted facade) change only the LoD-2
+    model the estimators get, not the true world the scanners see; clutter adds points to the scans; the pose
+    outlier burst is added to the written pose information (riegl or artificial). Applied in georef_fg/sim/faults.py.
+    """
+
+    clutter_share: float = Field(0.0, ge=0, le=5)          # extra points per epoch and scanner / reference count:
+    clutter_share_of: Literal["all", "facade"] = "all"      # all measured points, or those near model walls
+    clutter_offset_m: tuple[float, float] = (0.2, 1.0)      # U(a, b) distance in front of the wall (sensor side)
+    clutter_near_facade_m: float = Field(0.3, gt=0)         # clutter is seeded at points this close to a model wall
+    missing_building: str = ""                              # building id dropped from the model (with its parts)
+    moved_facade: str = ""                                  # facade id moved in the model ...
+    moved_facade_m: float = 0.0                             # ... along its outward normal by this (m)
+    tilted_facade: str = ""                                 # facade id tilted in the model ...
+    tilted_facade_deg: float = 0.0                          # ... about its bottom edge (+: top leans outward)
+    pose_outlier_m: Vec3 = (0.0, 0.0, 0.0)                  # offset (e, n, u) added to the pose information ...
+    pose_outlier_start_s: float = 0.0                       # ... for epochs with start <= t < start + duration
+    pose_outlier_duration_s: float = Field(0.0, ge=0)
+
+    @property
+    def active(self) -> bool:
+        return self != FaultsConfig()
+
+
 class SimulationConfig(_Frozen):
     frame: FrameConfig = FrameConfig()
     world: WorldConfig
     platform: PlatformConfig = PlatformConfig()
     scanners: tuple[ScannerConfig, ...] = Field(min_length=1)
     poses: PosesConfig = PosesConfig()
+    faults: FaultsConfig = FaultsConfig()
     laz_scale_m: float = Field(1e-4, gt=0)
 
 

@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from georef_fg.conventions import euler_to_matrix
 from georef_fg.errors import ConfigError
-from georef_fg.sim import platforms, poses, world as worlds
+from georef_fg.sim import faults as simfaults, platforms, poses, world as worlds
 from georef_fg.sim.config import (CityGMLWorld, InnerCourtyardWorld, ScenarioConfig, UrbanCanyonWorld,
                                   load_scenario, resolve_model_path)
 from georef_fg.sim.scanners import RayCaster, SimScanner, measure_epoch
@@ -160,7 +161,9 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     traj = traj_full.head(K)
 
     # --- model and DTM (through the geodata writers; read back by load_dataset)
-    model = building_model(world, frame, f"simulated {world.kind}")
+    fc = sim.faults
+    model = building_model(simfaults.apply_model_faults(world, fc, scenario_path), frame,
+                           f"simulated {world.kind}")
     write_citygml(model, out / "model.gml")
     dtm = DTM(world.dtm_x0, world.dtm_y0, world.dtm_resolution_m, world.dtm_heights, frame, "simulated")
     write_geotiff(dtm, out / "dtm.tif")
@@ -183,7 +186,7 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
                         "file": f"scans/{sc.cfg.name}.laz", "lever_arm_m": list(sc.cfg.lever_arm_m),
                         "boresight_deg": list(sc.cfg.boresight_deg)} for sc in scanners]
     if kind != "none":
-        src = riegl if kind == "riegl" else art
+        src = simfaults.apply_pose_outliers(riegl if kind == "riegl" else art, fc)
         write_pose_csv(out / "pose_information.csv", frame, src.times_s[:K], src.t[:K], src.theta[:K])
         doc["pose_information"] = {"file": "pose_information.csv", "kind": kind}
         if kind == "artificial":
@@ -209,6 +212,10 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     writers = [LazStreamWriter(out / "scans" / f"{sc.cfg.name}.laz", sim.laz_scale_m) for sc in scanners]
     dt = 1.0 / sim.platform.rate_hz
     counts = np.zeros(K, dtype=np.int64)
+    n_clutter = 0
+    walls = None
+    if fc.clutter_share > 0:      # seeded at the unfaulted model's walls (close to the true ones)
+        walls = building_model(world, frame, "clutter").select(("wall",))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -217,6 +224,15 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     try:
         for k in range(K):
             res = measure_epoch(caster, scanners, traj.t[k], traj.theta[k], rng_for(seed, "scan", k))
+            if walls is not None:
+                R_k = euler_to_matrix(traj.theta[k])
+                r_c = rng_for(seed, "fault_clutter", k)
+                res2 = []
+                for sc, (p, frac) in zip(scanners, res):
+                    p, frac, n = simfaults.add_clutter(p, frac, sc.R_bs, sc.t_bs, traj.t[k], R_k, walls, fc, r_c)
+                    n_clutter += n
+                    res2.append((p, frac))
+                res = res2
             for w, sc, (p, frac) in zip(writers, scanners, res):
                 w.write(p, traj.times_s[k] + frac * dt, sc.id)
                 counts[k] += len(p)
@@ -235,6 +251,10 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
                        "motion_distortion": False,
                        "note": "all points of an epoch are measured from the epoch's pose (no motion "
                                "distortion); truth/ is simulation-only"}
+    if fc.active:               # only then: datasets without faults stay byte-identical
+        mask = simfaults.pose_outlier_mask(traj.times_s, fc)
+        doc["metadata"]["faults"] = {**fc.model_dump(mode="json"), "clutter_points_written": int(n_clutter),
+                                     "pose_outlier_epochs": [int(i) for i in np.flatnonzero(mask)]}
     (out / DATASET_FILE).write_text(toml_dumps(doc) + "\n")
     log.info("simulated %s: %d epochs, %d points, into %s", cfg.name, K, int(counts.sum()), out)
     return out

@@ -1,0 +1,141 @@
+#!/usr/bin/env python
+"""Robustness bench (issue 8, Must-show 1 and 2): urban canyon (artificial pose), clean vs faulted.
+
+    .venv/bin/python tools/bench_robustness.py [--epochs 1500] [--estimators smoother,iekf,isam2] \
+        [--json results/bench_robustness.json]
+
+Datasets (simulated once, cached in results/.cache; same seed, world, trajectory and scans):
+  clean   scenarios/urban_canyon_artificial.toml
+  faulted scenarios/faults/urban_canyon_artificial_clutter_moved.toml (20 % clutter points 0.2-1 m in front of
+          the facades + facade UC_W00_wall0 moved by 0.5 m in the model)
+  burst   scenarios/faults/urban_canyon_artificial_pose_burst.toml (pose information +100 m east, 10 s .. 11 s)
+Each dataset is run with the scenario's estimation config ("non-robust") and with the robust settings
+("robust": graph.robust_kernel = huber on the point factors, graph.robust_pose_prior = true, iekf
+innovation_gate_k = --gate-k). Printed per estimator and setting: 3-D RMSE (laser tracker reference) clean and
+faulted, rise in %, and the maximum 3-D position deviation of the burst run from the clean run (cm, over all
+epochs, so during and after the burst; the burst epochs must be within --epochs). JSON with all numbers.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SCENARIOS = {"clean": REPO / "scenarios" / "urban_canyon_artificial.toml",
+             "faulted": REPO / "scenarios" / "faults" / "urban_canyon_artificial_clutter_moved.toml",
+             "burst": REPO / "scenarios" / "faults" / "urban_canyon_artificial_pose_burst.toml"}
+
+
+def robust_config(cfg, gate_k: float, kernel: str):
+    graph = cfg.graph.model_copy(update={"robust_kernel": kernel, "robust_pose_prior": True})
+    iekf = cfg.iekf.model_copy(update={"innovation_gate_k": gate_k})
+    return cfg.model_copy(update={"graph": graph, "iekf": iekf})
+
+
+def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str, out_root: Path) -> dict:
+    import numpy as np
+
+    from georef_fg.io.dataset import load_dataset
+    from georef_fg.pipeline import git_revision, run, simulate_cached
+    from georef_fg.sim.config import load_scenario
+
+    settings = {}
+    runs: dict = {}
+    positions: dict = {}
+    for ds_name, scen in SCENARIOS.items():
+        sc = load_scenario(scen)
+        settings.setdefault("non-robust", sc.estimation)
+        settings.setdefault("robust", robust_config(sc.estimation, gate_k, kernel))
+        ds_path = simulate_cached(scen, REPO / "results" / ".cache", epochs=epochs, progress=False)
+        dataset = load_dataset(ds_path, epochs=epochs)
+        for st_name, cfg in settings.items():
+            t0 = time.perf_counter()
+            res = run(dataset, cfg, estimators, out_root / f"{ds_name}-{st_name}", epochs=epochs, progress=False,
+                      dataset_path=ds_path, seed=sc.seed, source=scen)
+            for name in estimators:
+                e = res.summary["estimators"].get(name, {})
+                runs[(ds_name, st_name, name)] = {"rmse_3d_m": (e.get("rmse_m") or {}).get("3d"),
+                                                  "rmse_m": e.get("rmse_m"), "runtime_s": e.get("runtime_s"),
+                                                  "error": e.get("error")}
+                if name in res.results:
+                    positions[(ds_name, st_name, name)] = (res.results[name].times_s,
+                                                           res.results[name].positions)
+            print(f"{ds_name}/{st_name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    burst = load_scenario(SCENARIOS["burst"]).simulation.faults
+    table = []
+    for st_name in settings:
+        for name in estimators:
+            c, f = runs[("clean", st_name, name)], runs[("faulted", st_name, name)]
+            row = {"estimator": name, "setting": st_name, "rmse_clean_m": c["rmse_3d_m"],
+                   "rmse_faulted_m": f["rmse_3d_m"], "rise_percent": None, "burst_max_dev_m": None,
+                   "burst_max_dev_after_start_m": None}
+            if c["rmse_3d_m"] and f["rmse_3d_m"] is not None:
+                row["rise_percent"] = 100.0 * (f["rmse_3d_m"] / c["rmse_3d_m"] - 1.0)
+            pc, pb = positions.get(("clean", st_name, name)), positions.get(("burst", st_name, name))
+            if pc is not None and pb is not None and pc[1].shape == pb[1].shape:
+                dev = np.linalg.norm(pb[1] - pc[1], axis=1)
+                row["burst_max_dev_m"] = float(dev.max())
+                after = pc[0] >= burst.pose_outlier_start_s
+                row["burst_max_dev_after_start_m"] = float(dev[after].max()) if after.any() else None
+            table.append(row)
+    return {"epochs": epochs, "estimators": estimators, "gate_k": gate_k, "robust_kernel": kernel,
+            "git_revision": git_revision(), "scenarios": {k: str(v) for k, v in SCENARIOS.items()},
+            "burst": burst.model_dump(mode="json"),
+            "runs": [{"dataset": k[0], "setting": k[1], "estimator": k[2], **v} for k, v in runs.items()],
+            "table": table}
+
+
+def format_table(result: dict) -> str:
+    def f(v, fmt):
+        return format(v, fmt) if isinstance(v, (int, float)) else "-"
+
+    head = (f"{'estimator':<12}{'setting':<12}{'RMSE clean cm':>14}{'RMSE fault cm':>14}{'rise %':>9}"
+            f"{'burst max dev cm':>18}")
+    lines = [f"urban canyon (artificial pose), epochs {result['epochs'] or 'all'}; faulted = "
+             f"{Path(result['scenarios']['faulted']).name}; burst = {result['burst']['pose_outlier_m']} m for "
+             f"{result['burst']['pose_outlier_duration_s']} s at {result['burst']['pose_outlier_start_s']} s",
+             head, "-" * len(head)]
+    for r in result["table"]:
+        lines.append(f"{r['estimator']:<12}{r['setting']:<12}"
+                     f"{f(r['rmse_clean_m'] and 100 * r['rmse_clean_m'], '.2f'):>14}"
+                     f"{f(r['rmse_faulted_m'] and 100 * r['rmse_faulted_m'], '.2f'):>14}"
+                     f"{f(r['rise_percent'], '+.1f'):>9}"
+                     f"{f(r['burst_max_dev_m'] is not None and 100 * r['burst_max_dev_m'], '.2f'):>18}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--epochs", type=int, default=1500, help="epochs per run (burst at 10-11 s needs > 1100)")
+    ap.add_argument("--estimators", default="smoother,iekf,isam2")
+    ap.add_argument("--gate-k", type=float, default=3.0, help="IEKF innovation gate (robust setting)")
+    ap.add_argument("--kernel", default="huber", choices=("huber", "cauchy"))
+    ap.add_argument("--faulted", type=Path, default=None, help="another faulted scenario (default: the one above)")
+    ap.add_argument("--json", type=Path, default=REPO / "results" / "bench_robustness.json")
+    ap.add_argument("--out", type=Path, default=None, help="results directories (default: a temporary folder)")
+    a = ap.parse_args(argv)
+    ests = [e.strip() for e in a.estimators.split(",") if e.strip()]
+    if a.faulted is not None:
+        SCENARIOS["faulted"] = a.faulted.resolve()
+    if a.out is None:
+        with tempfile.TemporaryDirectory(prefix="bench_robustness_") as tmp:
+            result = bench(ests, a.epochs, a.gate_k, a.kernel, Path(tmp))
+    else:
+        result = bench(ests, a.epochs, a.gate_k, a.kernel, a.out)
+    text = format_table(result)
+    print(text)
+    result["table_text"] = text
+    a.json.parent.mkdir(parents=True, exist_ok=True)
+    a.json.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"JSON: {a.json}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
