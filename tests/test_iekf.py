@@ -501,3 +501,30 @@ def test_divergence_is_an_estimation_error(rng):
         IEKF().run(eps, ctx_for(EstimationConfig(), EmptyAssigner(), InitialState(Pose(np.zeros(3), np.zeros(3))),
                                 dt))
     assert e.value.epoch == 7
+
+
+def test_innovation_gate_drops_a_pose_information_outlier_per_block(rng):
+    """A +100 m position outlier in the pose information (orientation fine) is gated: the position block is
+    dropped, the orientation block kept. Independent reference: the same epoch given with a position sigma so
+    large that its weight is nil (1e9 m); without the gate the outlier drags the estimate by metres."""
+    dt, K, k_bad = 0.01, 80, 60
+    tr = cv_truth(K, dt)
+    sp, so = 0.05, math.radians(0.5)
+    eps = make_epochs(tr, dt, rng, planes=(), pose_sigma=(sp, so))
+    e = eps[k_bad]
+    z_t = e.pose_obs.t + np.array([100.0, 0.0, 0.0])
+    outlier = eps[:k_bad] + [Epoch(e.index, e.time_s, e.points_b, e.scanner_id,
+                                   PoseObservation(z_t, e.pose_obs.theta, sp, so))] + eps[k_bad + 1:]
+    reference = eps[:k_bad] + [Epoch(e.index, e.time_s, e.points_b, e.scanner_id,
+                                     PoseObservation(z_t, e.pose_obs.theta, 1e9, so))] + eps[k_bad + 1:]
+    init = truth_initial(tr, (0.03, -0.02, 0.01), (0.1, 0.1, -0.2))
+    gated_cfg = EstimationConfig(iekf=IEKFConfig(innovation_gate_k=5.0))
+    g = IEKF().run(outlier, ctx_for(gated_cfg, EmptyAssigner(), init, dt))
+    r = IEKF().run(reference, ctx_for(EstimationConfig(), EmptyAssigner(), init, dt))
+    u = IEKF().run(outlier, ctx_for(EstimationConfig(), EmptyAssigner(), init, dt))
+    blocks = g.diagnostics["n_pose_blocks_gated"]
+    assert blocks[k_bad] == 1 and blocks.sum() == 1          # only the outlier's position block (k = 5: no tail)
+    np.testing.assert_allclose(g.positions, r.positions, atol=1e-9)
+    np.testing.assert_allclose(g.euler_rad, r.euler_rad, atol=1e-12)
+    assert np.linalg.norm(u.positions[k_bad] - tr.t[k_bad]) > 1.0
+    assert np.linalg.norm(g.positions[k_bad] - tr.t[k_bad]) < 0.1

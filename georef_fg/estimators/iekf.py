@@ -34,7 +34,8 @@ import numpy as np
 from georef_fg.config import EstimationConfig
 from georef_fg.conventions import FloatArray, Pose, euler_rate_jacobians, euler_to_matrix
 from georef_fg.errors import ConfigError, EstimationError
-from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult, ProgressCallback
+from georef_fg.estimators.base import (Assignment, Epoch, EstimationContext, EstimationResult, PoseObservation,
+                                       ProgressCallback)
 from georef_fg._numba import use_kernels
 from georef_fg.estimators import iekf_kernels as _k
 from georef_fg.estimators.state import (KINEMATIC_DIM, PLANE_DIM, StateLayout, SystemModel, effective_dt, grow,
@@ -399,7 +400,7 @@ class _Run:
                                                                                   self.ctx.dt_s))
         self.t_prev = ep.time_s
         info = {"iterations": 0, "n_points": 0, "n_planes": 0, "active": False, "gated": 0, "rejected": 0,
-                "plane_ids": frozenset()}
+                "pose_gated": 0, "plane_ids": frozenset()}
         if ep.points_b.shape[0]:
             pose = Pose(self.x[lay.pos].copy(), self.x[lay.rot].copy())
             asg = self.ctx.assigner.assign(ep.points_b, pose, self.P[lay.pose, lay.pose].copy())
@@ -408,6 +409,8 @@ class _Run:
         info["rejected"] = int(asg.n_rejected)
         fixed, plane_rows, point_plane = self._blocks(asg, ep, info)
         obs = ep.pose_obs if self.cfg.use_pose_information else None
+        if self.gate_k is not None and obs is not None:
+            obs = self._gate_pose(obs, info)
         n_rows = (fixed.n if fixed else 0) + (plane_rows.n if plane_rows else 0)
         if n_rows == 0 and obs is None:
             if info["active"]:          # a plane was just initialised: hold the constraints
@@ -470,6 +473,25 @@ class _Run:
             plane_rows = _PlaneRows(asg.points_b[con_pts], state_idx[pidx[con_pts]], asg.sigma_m[con_pts])
         point_plane = np.concatenate([pidx[fixed_mask], pidx[con_pts]])
         return fixed, plane_rows, point_plane
+
+    def _gate_pose(self, obs: PoseObservation, info: dict) -> PoseObservation | None:
+        """Innovation gate on the pose information, per block: the position (orientation) block is dropped when
+        a component's |z_i - x^-_i| exceeds k sqrt(P^-_ii + sigma^2) (angles wrapped). A dropped block gets
+        zero weight (sigma = inf); info["pose_gated"] counts dropped blocks (0, 1 or 2)."""
+        lay, x, P = self.layout, self.x, self.P
+        k = self.gate_k
+        var = np.diagonal(P)
+        r_t = np.asarray(obs.t, dtype=float) - x[lay.pos]
+        r_th = wrap_fast(np.asarray(obs.theta, dtype=float) - x[lay.rot])
+        ok_t = bool(np.all(np.abs(r_t) <= k * np.sqrt(var[lay.pos] + obs.sigma_position_m**2)))
+        ok_th = bool(np.all(np.abs(r_th) <= k * np.sqrt(var[lay.rot] + obs.sigma_orientation_rad**2)))
+        info["pose_gated"] = int(not ok_t) + int(not ok_th)
+        if ok_t and ok_th:
+            return obs
+        if not ok_t and not ok_th:
+            return None
+        return PoseObservation(obs.t, obs.theta, obs.sigma_position_m if ok_t else math.inf,
+                               obs.sigma_orientation_rad if ok_th else math.inf)
 
     def _gate(self, fixed, plane_rows, point_plane, info):
         """Drop points whose innovation |h(x^-)| exceeds k sqrt(a P^- a^T + sigma^2)."""
@@ -620,6 +642,7 @@ class IEKF:
         npl = np.zeros(K, dtype=int)
         active = np.zeros(K, dtype=bool)
         gated = np.zeros(K, dtype=int)
+        pose_gated = np.zeros(K, dtype=int)
         rejected = np.zeros(K, dtype=int)
         plane_ids: list[frozenset[str]] = []
         start = time.perf_counter()
@@ -640,6 +663,7 @@ class IEKF:
             covs[k] = run.P[lay.pose, lay.pose]
             iters[k], npts[k], npl[k] = info["iterations"], info["n_points"], info["n_planes"]
             active[k], gated[k], rejected[k] = info["active"], info["gated"], info["rejected"]
+            pose_gated[k] = info["pose_gated"]
             plane_ids.append(info["plane_ids"])
             if progress is not None:
                 progress(1)
@@ -651,6 +675,7 @@ class IEKF:
             "constraint_plane_sigmas": sig,
             "constraint_init_epoch": dict(run.init_epoch),
             "n_gated": gated,
+            "n_pose_blocks_gated": pose_gated,
             "n_rejected": rejected,
         }
         log.debug("iekf: %d epochs, %.3f s, mean %.1f iterations", K, runtime, float(iters.mean()) if K else 0.0)
