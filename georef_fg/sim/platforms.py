@@ -58,6 +58,18 @@ def _finish(times: FloatArray, xyz: FloatArray, theta: FloatArray) -> Trajectory
     return Trajectory(times, xyz, theta, vel, rate)
 
 
+def _ground_attitude(world: World, xy: FloatArray, times: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A car following the terrain: heading kappa from the plan-view velocity, pitch phi and roll omega from
+    the ground slope over 1 m along and across the heading (rad, world frame)."""
+    vxy = np.gradient(xy, times, axis=0)
+    kappa = np.arctan2(vxy[:, 1], vxy[:, 0])
+    f = np.column_stack([np.cos(kappa), np.sin(kappa)])
+    left = np.column_stack([-np.sin(kappa), np.cos(kappa)])
+    phi = -np.arctan(world.ground_height(xy + 0.5 * f) - world.ground_height(xy - 0.5 * f))
+    omega = np.arctan(world.ground_height(xy + 0.5 * left) - world.ground_height(xy - 0.5 * left))
+    return omega, phi, kappa
+
+
 def car_on_street(cfg: PlatformConfig, world: World, rng: np.random.Generator) -> Trajectory:
     times = epoch_times(cfg)
     tau = times - times[0]
@@ -82,15 +94,8 @@ def car_on_street(cfg: PlatformConfig, world: World, rng: np.random.Generator) -
         xyz = np.column_stack([xy, z])
         length = float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum())
         scale *= cfg.length_m / length
-    vxy = np.gradient(xy, times, axis=0)
-    kappa = np.arctan2(vxy[:, 1], vxy[:, 0])
-    f = np.column_stack([np.cos(kappa), np.sin(kappa)])
-    left = np.column_stack([-np.sin(kappa), np.cos(kappa)])
-    slope_f = (world.ground_height(xy + 0.5 * f) - world.ground_height(xy - 0.5 * f))
-    slope_l = (world.ground_height(xy + 0.5 * left) - world.ground_height(xy - 0.5 * left))
-    phi = -np.arctan(slope_f) + bump_pitch
-    omega = np.arctan(slope_l)
-    return _finish(times, xyz, np.column_stack([omega, phi, kappa]))
+    omega, phi, kappa = _ground_attitude(world, xy, times)
+    return _finish(times, xyz, np.column_stack([omega, phi + bump_pitch, kappa]))
 
 
 def _rounded_rect(sigma: FloatArray, hx: float, hy: float, r: float) -> tuple[FloatArray, FloatArray]:
@@ -179,10 +184,5 @@ def car_on_waypoints(cfg: PlatformConfig, world: World, waypoints_xy: FloatArray
         xyz = np.column_stack([xy, z])
         length = float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum())
         scale *= cfg.length_m / length
-    vxy = np.gradient(xy, times, axis=0)
-    kappa = np.arctan2(vxy[:, 1], vxy[:, 0])
-    f = np.column_stack([np.cos(kappa), np.sin(kappa)])
-    left = np.column_stack([-np.sin(kappa), np.cos(kappa)])
-    phi = -np.arctan(world.ground_height(xy + 0.5 * f) - world.ground_height(xy - 0.5 * f))
-    omega = np.arctan(world.ground_height(xy + 0.5 * left) - world.ground_height(xy - 0.5 * left))
+    omega, phi, kappa = _ground_attitude(world, xy, times)
     return _finish(times, xyz, np.column_stack([omega, phi, kappa]))
