@@ -214,6 +214,16 @@ def _ellipsoid_params(crs: pyproj.CRS) -> str:
     return f"+a={float(ell.semi_major_metre)!r} +b={float(ell.semi_minor_metre)!r}"
 
 
+def _as_points(a: ArrayLike) -> tuple[FloatArray, bool]:
+    """(N,3) or (3,) -> ((N,3) float array, whether the input was a single point)."""
+    P = np.asarray(a, dtype=float)
+    single = P.ndim == 1
+    P = np.atleast_2d(P)
+    if P.shape[-1] != 3:
+        raise ValueError(f"expected (N,3) coordinates, got shape {P.shape}")
+    return P, single
+
+
 @dataclass(frozen=True)
 class LocalFrame:
     """The world frame: local topocentric ENU at `origin` (project CRS coordinates, (3,)).
@@ -294,11 +304,7 @@ class LocalFrame:
 
     def to_local(self, xyz: ArrayLike) -> FloatArray:
         """(N,3) or (3,) project-CRS coordinates -> world ENU metres, same shape. NaN stays NaN."""
-        P = np.asarray(xyz, dtype=float)
-        single = P.ndim == 1
-        P = np.atleast_2d(P)
-        if P.shape[-1] != 3:
-            raise ValueError(f"expected (N,3) coordinates, got shape {P.shape}")
+        P, single = _as_points(xyz)
         if self.is_local:
             out = P - self.origin
         else:
@@ -311,11 +317,7 @@ class LocalFrame:
 
     def to_project(self, enu: ArrayLike) -> FloatArray:
         """(N,3) or (3,) world ENU metres -> project-CRS coordinates, same shape."""
-        P = np.asarray(enu, dtype=float)
-        single = P.ndim == 1
-        P = np.atleast_2d(P)
-        if P.shape[-1] != 3:
-            raise ValueError(f"expected (N,3) coordinates, got shape {P.shape}")
+        P, single = _as_points(enu)
         if self.is_local:
             out = P + self.origin
         else:
