@@ -39,7 +39,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     run_from_cli(Path(args.source), Path(args.out), estimators=args.estimators, epochs=args.epochs,
                  config=None if args.config is None else Path(args.config), resume=args.resume,
-                 progress=not args.quiet, report=not args.no_report)
+                 progress=not args.quiet, report=not args.no_report, checkpoint_every=args.checkpoint_every)
     return 0
 
 
@@ -67,6 +67,16 @@ def _cmd_study(args: argparse.Namespace) -> int:
                        workers=args.workers, realisations=args.realisations, epochs=args.epochs,
                        resume=args.resume, progress=not args.quiet)
     return 0
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
 
 
 def _estimator_list(text: str) -> tuple[str, ...]:
@@ -103,7 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated: lkf,iekf,isam2,smoother,fixed-lag (default: the config's list)")
     s.add_argument("--epochs", type=int, default=None)
     s.add_argument("--config", default=None, help="TOML with an [estimation] table (for a dataset directory)")
-    s.add_argument("--resume", action="store_true", help="continue a killed run from its checkpoints")
+    s.add_argument("--resume", action="store_true",
+                   help="continue a killed run: finished estimators are kept, the LKF/IEKF continue from their "
+                        "newest epoch checkpoint, the graph estimators restart")
+    s.add_argument("--checkpoint-every", type=_non_negative_int, default=None, metavar="N",
+                   help="epoch checkpoints every N epochs (overrides estimation.checkpoint_every_epochs, "
+                        "default 500; 0: none)")
     s.add_argument("--no-report", action="store_true", help="skip figures and report.html")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_cmd_run)

@@ -70,6 +70,15 @@ class AssignmentConfig(_Frozen):
     use_dtm: bool = True
     dtm_gate_m: float = Field(0.5, gt=0)
     min_dtm_points_per_cell: int = Field(3, ge=1)
+    # robust gates against clutter and model errors (issue 8; georef_fg/objectspace/robust_gates.py), opt-in:
+    # occluder test: per facade the wall is located from the back (this quantile of the distances towards the
+    # sensor) and points clearly in front of it (objects between sensor and wall) are dropped before the MAD test
+    occluder_test: bool = False
+    occluder_quantile: float = Field(0.25, gt=0, lt=0.5)
+    # facade consensus: per epoch a robust pose correction in which every facade counts as at most
+    # consensus_points points; facades whose mean residual then exceeds the allowance + k sigma are dropped
+    facade_consensus: bool = False
+    consensus_points: int = Field(10, ge=1)
 
 
 class ConstraintConfig(_Frozen):
@@ -115,6 +124,9 @@ class EstimationConfig(_Frozen):
     constraints: ConstraintConfig = ConstraintConfig()
     iekf: IEKFConfig = IEKFConfig()
     graph: GraphConfig = GraphConfig()
+    # epoch checkpoints of the LKF and the IEKF every N epochs in <out>/.checkpoints (georef_fg.checkpoint),
+    # continued by `georef-fg run --resume`; 0 disables them. Does not change any result (not fingerprinted).
+    checkpoint_every_epochs: int = Field(500, ge=0)
 
     @field_validator("estimators")
     @classmethod

@@ -26,6 +26,8 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 import georef_fg
+from georef_fg.checkpoint import (MANIFEST_SUFFIX, EpochCheckpoint, code_digest, epoch_digest, files_digest,
+                                  open_checkpoint, remove_stale_temporaries)
 from georef_fg.config import EstimationConfig, deg, load_estimation_config
 from georef_fg.errors import ConfigError, DataError, EstimationError, GeorefError
 from georef_fg.estimators.base import (Assigner, Epoch, EstimationContext, EstimationResult, Estimator,
@@ -274,7 +276,12 @@ def get_assigner(dataset: Any, cfg: EstimationConfig) -> Assigner:
     import georef_fg._o3d  # noqa: F401 - load open3d here, not inside the first timed estimator epoch
     from georef_fg.objectspace.assignment import PlaneAssigner
 
-    return PlaneAssigner(dataset.model, dataset.dtm, cfg.assignment, cfg.measurement, cfg.constraints.facades)
+    asg = PlaneAssigner(dataset.model, dataset.dtm, cfg.assignment, cfg.measurement, cfg.constraints.facades)
+    if cfg.assignment.facade_consensus:      # opt-in robust gate (issue 8, objectspace/robust_gates.py)
+        from georef_fg.objectspace.robust_gates import ConsensusAssigner
+
+        return ConsensusAssigner(asg, cfg.assignment)
+    return asg
 
 
 def epoch_interval(dataset: Any, epochs: Sequence[Epoch]) -> float:
@@ -316,11 +323,19 @@ def pose_pseudo_result(dataset: Any, epochs: Sequence[Epoch], cfg: EstimationCon
 
 def run_estimator(estimator: Estimator, epochs: Sequence[Epoch], ctx: EstimationContext,
                   progress: bool = False) -> tuple[EstimationResult, float]:
-    """Run one estimator over the epochs; returns (result, wall time s including its assignment)."""
+    """Run one estimator over the epochs; returns (result, wall time s including its assignment).
+
+    With an epoch checkpoint in ctx.checkpoint that was resumed, the progress bar starts at its epoch and the
+    wall time includes the sessions before (the checkpoint's recorded run time)."""
+    ck = ctx.checkpoint
     with _progress_bar(progress, len(epochs), estimator.name) as bar:
+        if ck is not None and ck.start:
+            bar.update(ck.start)
         t0 = time.perf_counter()
         result = estimator.run(epochs, ctx, progress=bar.update)
         wall = time.perf_counter() - t0
+    if ck is not None:
+        wall += ck.runtime_before_s
     return result, wall
 
 
@@ -342,13 +357,46 @@ def write_estimate(out_dir: Path, name: str, result: EstimationResult, frame: An
         log.warning("%s: %d epochs with non-finite pose or covariance left out of the results", name, n_bad)
     xyz = np.asarray(frame.to_project(result.positions[ok]), float).reshape(-1, 3)
     labels = None if degenerate_axes is None else [a for a, keep in zip(degenerate_axes, ok) if keep]
+    rejected, downweighted = epoch_diagnostics(result)
     table = rio.trajectory_table(result.times_s[ok], xyz, result.euler_rad[ok], result.covariances[ok],
-                                 result.n_points[ok], result.n_planes[ok], labels)
+                                 result.n_points[ok], result.n_planes[ok], labels,
+                                 None if rejected is None else rejected[ok],
+                                 None if downweighted is None else downweighted[ok])
     csv_path, tum_path, cov_path = rio.trajectory_paths(out_dir, name)
     rio.write_trajectory_csv(csv_path, table)
     rio.write_tum(tum_path, table)
     rio.write_covariances(cov_path, np.asarray(result.covariances, float)[ok])
     return n_bad
+
+
+def _per_epoch_counts(result: EstimationResult, key: str) -> np.ndarray | None:
+    v = result.diagnostics.get(key)
+    if v is None:
+        return None
+    a = np.asarray(v)
+    if a.shape != (result.epochs,) or a.dtype.kind not in "iub":
+        log.warning("%s: diagnostics[%r] is not one count per epoch: not written", result.name, key)
+        return None
+    return a.astype(int)
+
+
+def epoch_diagnostics(result: EstimationResult) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Per-epoch robustness diagnostics of a result, the `n_rejected` and `n_downweighted` CSV columns:
+    (K,) int arrays, or None when the estimator has none (lkf, pose).
+
+    n_rejected: diagnostics["n_rejected"], points the assignment did not assign (Assignment.n_rejected: outside
+    every gate / polygon, or removed by its MAD, surface, ambiguity or minimum-support tests).
+    n_downweighted: diagnostics["n_downweighted"] (graph estimators: robust factors whose kernel acts at the
+    solution) or, for the IEKF, diagnostics["n_gated"] + diagnostics["n_pose_blocks_gated"] (observations its
+    innovation gate removed: points, and position / orientation blocks of the pose information)."""
+    rejected = _per_epoch_counts(result, "n_rejected")
+    down = _per_epoch_counts(result, "n_downweighted")
+    if down is None and "n_gated" in result.diagnostics:
+        gated = _per_epoch_counts(result, "n_gated")
+        pose = _per_epoch_counts(result, "n_pose_blocks_gated")
+        if gated is not None:
+            down = gated + (0 if pose is None else pose)
+    return rejected, down
 
 
 def _distinct_planes(result: EstimationResult) -> tuple[int | None, int | None]:
@@ -359,11 +407,64 @@ def _distinct_planes(result: EstimationResult) -> tuple[int | None, int | None]:
     return len(ids) - dtm, dtm
 
 
+_SCALARS = (bool, int, float, str, np.integer, np.floating, np.bool_)
+#: diagnostics that constraint_plane_summary reports (summary["constraint_planes"]), not repeated in "diagnostics"
+_PLANE_KEYS = ("constraint_planes", "constraint_plane_sigmas", "constraint_init_epoch")
+
+
+def _scalar(v: Any) -> Any:
+    return v.item() if isinstance(v, (np.generic,)) else v
+
+
 def _scalar_diagnostics(diag: dict[str, Any]) -> dict[str, Any]:
-    out = {}
+    """summary.json's view of an estimator's diagnostics: scalars as they are; a 1-D numeric or boolean array
+    (one value per epoch or per round, e.g. the IEKF's n_gated, n_pose_blocks_gated, n_rejected,
+    constraint_active) as {"n", "sum", "max", "nonzero"} (counts and flags) or {"n", "mean", "max", "last"}
+    (floats); a dict of scalars as it is. Constraint planes have their own entry (constraint_plane_summary);
+    anything else (isam2's smoothed result) is left out."""
+    out: dict[str, Any] = {}
     for k, v in diag.items():
-        if isinstance(v, (bool, int, float, str, np.integer, np.floating, np.bool_)):
-            out[k] = v
+        if k in _PLANE_KEYS:
+            continue
+        if isinstance(v, _SCALARS):
+            out[k] = _scalar(v)
+        elif isinstance(v, (np.ndarray, list, tuple)) and not isinstance(v, str):
+            a = np.asarray(v)
+            if a.ndim != 1 or a.dtype.kind not in "biuf":
+                continue
+            if a.size == 0:
+                out[k] = {"n": 0}
+            elif a.dtype.kind in "biu":
+                out[k] = {"n": int(a.size), "sum": int(a.sum()), "max": int(a.max()),
+                          "nonzero": int(np.count_nonzero(a))}
+            else:
+                fin = a[np.isfinite(a)]
+                out[k] = {"n": int(a.size), "mean": float(fin.mean()) if fin.size else None,
+                          "max": float(fin.max()) if fin.size else None, "last": float(a[-1])}
+        elif isinstance(v, dict) and v and all(isinstance(x, _SCALARS) for x in v.values()):
+            out[k] = {str(kk): _scalar(x) for kk, x in v.items()}
+    return out
+
+
+def constraint_plane_summary(diag: dict[str, Any]) -> dict[str, Any] | None:
+    """The estimated constraint-facade planes of a result (diagnostics "constraint_planes" [n (3), d] and
+    "constraint_plane_sigmas", as the IEKF and the graph estimators report them): facade id -> {"n", "d",
+    "sigma_n", "sigma_d", "init_epoch"} (world frame, n . p - d = 0, m; None where unknown), or None without
+    planes. The evaluation adds the comparison with the true facade (evaluation.planes)."""
+    planes = diag.get("constraint_planes") or {}
+    if not planes:
+        return None
+    sig = diag.get("constraint_plane_sigmas") or {}
+    init = diag.get("constraint_init_epoch") or {}
+    out = {}
+    for fid, nd in planes.items():
+        nd = np.asarray(nd, dtype=float).reshape(4)
+        s = sig.get(fid)
+        s = None if s is None or len(s) != 4 else np.asarray(s, dtype=float)
+        out[str(fid)] = {"n": nd[:3].tolist(), "d": float(nd[3]),
+                         "sigma_n": None if s is None else s[:3].tolist(),
+                         "sigma_d": None if s is None else float(s[3]),
+                         "init_epoch": None if fid not in init else int(init[fid])}
     return out
 
 
@@ -373,6 +474,7 @@ def estimator_stats(result: EstimationResult, wall_s: float, duration_s: float, 
     np_ = np.asarray(result.n_points, float)
     nl = np.asarray(result.n_planes, float)
     it = np.asarray(result.iterations, float)
+    rejected, down = epoch_diagnostics(result)
     return {
         "runtime_s": wall_s,
         "estimator_runtime_s": float(result.runtime_s),
@@ -387,7 +489,13 @@ def estimator_stats(result: EstimationResult, wall_s: float, duration_s: float, 
         "distinct_facades": facades,
         "distinct_dtm_cells": cells,
         "mean_iterations": float(it.mean()) if it.size else 0.0,
+        "max_iterations": int(it.max()) if it.size else 0,
+        # sums of the per-epoch n_rejected / n_downweighted columns (None: the estimator has none)
+        "rejected_points_total": None if rejected is None else int(rejected.sum()),
+        "downweighted_total": None if down is None else int(down.sum()),
+        "downweighted_epochs": None if down is None else int(np.count_nonzero(down)),
         "diagnostics": _scalar_diagnostics(result.diagnostics),
+        "constraint_planes": constraint_plane_summary(result.diagnostics),
     }
 
 
@@ -407,6 +515,11 @@ class RecordingAssigner:
         self.assignments: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None] * len(self._epochs)
         self.n_calls = 0
         self.unmatched = 0
+        K = len(self._epochs)
+        # the inputs of each epoch's last call, (K,) / (K,3) / (K,3) / (K,6,6): saved with the epoch
+        # checkpoints so that a resumed run re-creates the assignments of the epochs before it (replay())
+        self.inputs = {"called": np.zeros(K, dtype=bool), "t": np.zeros((K, 3)), "theta": np.zeros((K, 3)),
+                       "cov": np.zeros((K, 6, 6))}
 
     def assign(self, points_b: np.ndarray, pose: Any, pose_cov: np.ndarray) -> Any:
         a = self.inner.assign(points_b, pose, pose_cov)
@@ -414,9 +527,30 @@ class RecordingAssigner:
         k = self._index.get(id(points_b))
         if k is not None and self._epochs[k].points_b is points_b:
             self.assignments[k] = (a.points_b, a.normals, a.sigma_m)
+            inp = self.inputs
+            inp["called"][k] = True
+            inp["t"][k] = pose.t
+            inp["theta"][k] = pose.theta
+            inp["cov"][k] = np.nan if pose_cov is None else pose_cov
         else:
             self.unmatched += 1
         return a
+
+    def replay(self, upto: int) -> int:
+        """Re-create the recorded assignments of epochs [0, upto) from the recorded call inputs (restored from
+        an epoch checkpoint): the same deterministic assigner with the same pose and covariance gives the same
+        assignment. Returns the number of epochs re-assigned."""
+        from georef_fg.conventions import Pose
+
+        inp = self.inputs
+        n = 0
+        for k in np.flatnonzero(inp["called"][:upto]):
+            cov = inp["cov"][k]
+            a = self.inner.assign(self._epochs[k].points_b, Pose(inp["t"][k].copy(), inp["theta"][k].copy()),
+                                  None if np.isnan(cov).all() else cov.copy())
+            self.assignments[k] = (a.points_b, a.normals, a.sigma_m)
+            n += 1
+        return n
 
     def __getattr__(self, name: str) -> Any:      # anything else an estimator asks the assigner for
         if name == "inner":
@@ -555,8 +689,11 @@ def _assigned_statistics(summary: dict[str, Any], preferred: str = "iekf") -> di
 
 
 def _fingerprint(cfg: EstimationConfig, dataset_path: Path | None, epochs: int | None) -> str:
-    text = json.dumps({"cfg": cfg.model_dump(mode="json"), "dataset": str(dataset_path), "epochs": epochs},
-                      sort_keys=True)
+    """The run's identity for resuming: configuration (without the checkpoint period, which changes no
+    number), dataset path and epoch count."""
+    c = cfg.model_dump(mode="json")
+    c.pop("checkpoint_every_epochs", None)
+    text = json.dumps({"cfg": c, "dataset": str(dataset_path), "epochs": epochs}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -579,7 +716,7 @@ def _remove_previous_results(out_dir: Path) -> None:
     """A fresh run replaces the previous one: remove its trajectories, covariances and checkpoints (only files
     of our own naming patterns), so that no stale estimator is evaluated or plotted."""
     for pattern in ("trajectory_*.csv", "trajectory_*.tum", "covariance_*.npy", f"{CHECKPOINT_DIR}/*.json",
-                    "truth.csv", "reference.csv"):
+                    f"{CHECKPOINT_DIR}/*.epochs-*.npz", "truth.csv", "reference.csv"):
         for p in out_dir.glob(pattern):
             p.unlink(missing_ok=True)
 
@@ -588,15 +725,23 @@ def _remove_previous_results(out_dir: Path) -> None:
 def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimator] | None, out_dir: Path, *,
         epochs: int | None = None, progress: bool = False, resume: bool = False,
         assigner: Assigner | None = None, dataset_path: Path | None = None, seed: int | None = None,
-        source: Path | None = None) -> RunResult:
+        source: Path | None = None, prepared: tuple[list[Epoch], PreprocessStats] | None = None,
+        degeneracy: bool = True) -> RunResult:
     """Run estimators on a dataset and write the results directory (ARCHITECTURE.md "Results on disk").
 
     estimators: registry names or Estimator instances (default: cfg.estimators). The pose information, when the
     dataset has one, is added as the pseudo-estimator "pose"; an isam2 result's diagnostics["smoothed"] is
     written as "isam2-smoothed". A failing estimator is logged and recorded (summary "error"), the others run.
+    Crash safety: summary.json is removed first and written last (a results directory with a summary.json is
+    complete); every finished estimator leaves a completion record in `.checkpoints/<name>.json`, and the
+    estimators with epoch checkpoints (lkf, iekf: georef_fg.checkpoint) write one every
+    cfg.checkpoint_every_epochs epochs. resume=True skips the finished estimators of a run with the same
+    fingerprint and continues an interrupted one from its newest valid epoch checkpoint (the others restart
+    at epoch 0); "resumed_from_epoch" in its summary entry says where.
     Every estimator that assigns points gets its epochs' degeneracy (analyse_degeneracy on the assignments it
     used, recorded by a RecordingAssigner): the `degenerate_axes` CSV column, "degenerate_epochs" (epochs per
-    weak axis), "degenerate_epochs_total" and "degeneracy_s" in its summary entry, one warning line.
+    weak axis), "degenerate_epochs_total" and "degeneracy_s" in its summary entry, one warning line
+    (degeneracy=False skips it: ~0.5 s per estimator on the canyon, which a study does not use).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -608,7 +753,9 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
             raise ConfigError(f"unknown estimator '{item}' (known: {', '.join(ESTIMATORS)})", "estimators")
 
     # 1. the epoch stream (read, calibrate, subsample, pose information): shared, done once
-    epoch_list, pre = prepare_epochs_with_stats(dataset, cfg, epochs)
+    # (prepared: the result of prepare_epochs_with_stats(dataset, cfg, epochs) made by the caller, e.g. a study
+    # worker that reuses the scans of one dataset for many pose realisations)
+    epoch_list, pre = prepared if prepared is not None else prepare_epochs_with_stats(dataset, cfg, epochs)
     if not epoch_list:
         raise DataError("the dataset has no epochs", dataset_path)
     dt = epoch_interval(dataset, epoch_list)
@@ -644,16 +791,42 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
                        "dropped_nonfinite_points": pre.dropped_nonfinite},
         "estimators": {},
     }
+    (out_dir / rio.SUMMARY_FILE).unlink(missing_ok=True)     # present again only when this run completes
+    ckpt_dir = out_dir / CHECKPOINT_DIR
+    remove_stale_temporaries(out_dir)
+    remove_stale_temporaries(ckpt_dir)
     if not resume:
         _remove_previous_results(out_dir)
     _write_auxiliary(out_dir, dataset)
-    ckpt_dir = out_dir / CHECKPOINT_DIR
     results: dict[str, EstimationResult] = {}
     failed: dict[str, str] = {}
+    every = int(getattr(cfg, "checkpoint_every_epochs", 0) or 0)
+    epoch_fp: dict[str, Any] = {}
 
-    def record(name: str, result: EstimationResult, wall: float, rec: RecordingAssigner | None = None) -> None:
+    def open_epoch_checkpoint(name: str, rec: RecordingAssigner) -> EpochCheckpoint | None:
+        """The epoch checkpoint of estimator `name` (loaded when resuming); None when checkpoints are off."""
+        if every == 0 and not resume:
+            return None
+        if not epoch_fp:
+            epoch_fp.update(run=fp, code=code_digest(), epochs=epoch_digest(epoch_list, dt, ctx.initial),
+                            dataset_files=files_digest(dataset_path))
+        try:
+            ck = open_checkpoint(ckpt_dir, name, {**epoch_fp, "estimator": name}, every, len(epoch_list),
+                                 resume, extra={f"assign_{k}": v for k, v in rec.inputs.items()})
+        except ValueError as e:          # e.g. an estimator name that is no file name
+            log.warning("%s: no epoch checkpoints (%s)", name, e)
+            return None
+        if ck.start:
+            t0 = time.perf_counter()
+            n = rec.replay(ck.start)
+            log.info("%s: resumed after epoch %d (%d assignments re-created in %.2f s)", name, ck.start, n,
+                     time.perf_counter() - t0)
+        return ck
+
+    def record(name: str, result: EstimationResult, wall: float, rec: RecordingAssigner | None = None,
+               extra_stats: dict[str, Any] | None = None) -> None:
         labels, deg_stats = None, {}
-        if rec is not None:
+        if rec is not None and degeneracy:     # degeneracy=False (studies): no per-epoch axis analysis
             t_deg = time.perf_counter()
             found = analyse_degeneracy(result, epoch_list, rec.assignments, assigner)
             if found is not None:
@@ -667,6 +840,7 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
         n_bad = write_estimate(out_dir, name, result, dataset.frame, labels)
         stats = estimator_stats(result, wall, duration, n_bad)
         stats.update(deg_stats)
+        stats.update(extra_stats or {})
         summary["estimators"][name] = stats
         rio.atomic_write_text(ckpt_dir / f"{name}.json", json.dumps(
             rio.to_jsonable({"fingerprint": fp, "stats": stats}), allow_nan=False))
@@ -676,9 +850,16 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
         ck = ckpt_dir / f"{name}.json"
         if not (resume and ck.is_file() and rio.trajectory_paths(out_dir, name)[0].is_file()):
             return False
-        data = json.loads(ck.read_text())
-        if data.get("fingerprint") != fp:
+        try:
+            data = json.loads(ck.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            log.warning("%s: unreadable completion record %s: run again", name, ck)
             return False
+        if not isinstance(data, dict) or data.get("fingerprint") != fp or not isinstance(data.get("stats"), dict):
+            return False
+        for stale in ckpt_dir.glob(f"{name}.epochs-*.npz"):       # killed after completion, before the clean-up
+            stale.unlink(missing_ok=True)
+        (ckpt_dir / f"{name}{MANIFEST_SUFFIX}").unlink(missing_ok=True)
         summary["estimators"][name] = data["stats"]
         log.info("%s: resumed from its checkpoint", name)
         return True
@@ -689,15 +870,28 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
         record(POSE_NAME, pose_res, 0.0)
 
     # 5. every estimator on the same epochs
+    # a finished isam2 filter whose pass the smoother reuses (it checks: same epochs and context); its filter
+    # time is added to the smoother's wall time (diagnostics filter_reused, filter_runtime_s)
+    names = [i if isinstance(i, str) else i.name for i in names_or_est]
+    filter_run = None
     for item in names_or_est:
         name = item if isinstance(item, str) else item.name
         if resumed(name):
             resumed(name + SMOOTHED_SUFFIX)  # the smoothed trajectory of an isam2 run, if it had one
             continue
+        ck = None
         try:
             est = get_estimator(item) if isinstance(item, str) else item
+            if filter_run is not None and hasattr(est, "reuse_filter"):
+                est.reuse_filter(filter_run)
+                filter_run = None
             rec = RecordingAssigner(assigner, epoch_list)
-            result, wall = run_estimator(est, epoch_list, replace(ctx, assigner=rec), progress)
+            ck = open_epoch_checkpoint(name, rec)
+            result, wall = run_estimator(est, epoch_list, replace(ctx, assigner=rec, checkpoint=ck), progress)
+            if result.diagnostics.get("filter_reused"):
+                wall += float(result.diagnostics.get("filter_runtime_s", 0.0))
+            if name == "isam2" and "smoother" in names[names.index(name) + 1:]:
+                filter_run = est if getattr(est, "run_data", None) is not None else None
         except ImportError as e:
             failed[name] = f"not available ({e})"
             log.error("%s: not available: %s", name, e)
@@ -708,10 +902,16 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
             log.error("%s failed: %s", name, failed[name], exc_info=not isinstance(e, GeorefError))
             summary["estimators"][name] = {"error": failed[name]}
             continue
-        record(name, result, wall, rec)
+        resumed_at = {"resumed_from_epoch": 0 if ck is None else ck.start}
         smoothed = result.diagnostics.get("smoothed")
-        if isinstance(smoothed, EstimationResult):
-            record(name + SMOOTHED_SUFFIX, smoothed, wall, rec)   # the filter's assignments, smoothed poses
+        if isinstance(smoothed, EstimationResult):   # the filter's assignments, smoothed poses; written first,
+            summary["estimators"][name] = {}         # so that the filter's completion record implies both
+            record(name + SMOOTHED_SUFFIX, smoothed, wall, rec, resumed_at)
+        record(name, result, wall, rec, resumed_at)
+        if ck is not None:
+            if ck.n_saved:
+                log.info("%s: %d epoch checkpoints written in %.3f s", name, ck.n_saved, ck.save_s)
+            ck.clear()                   # after the completion record: the finished estimator needs none
         del rec
 
     # 6. evaluation from the written files (the same path as `georef-fg evaluate`)
@@ -725,9 +925,10 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
 
 def run_from_cli(source: Path, out: Path, estimators: Sequence[str] | None = None, epochs: int | None = None,
                  config: Path | None = None, resume: bool = False, progress: bool = True,
-                 report: bool = True) -> RunResult:
+                 report: bool = True, checkpoint_every: int | None = None) -> RunResult:
     """`georef-fg run`: simulate a scenario file first (cached), run, print the summary table, build the report.
 
+    checkpoint_every: overrides the configuration's checkpoint_every_epochs (>= 0; 0: no epoch checkpoints).
     Failed estimators are reported after everything else was written (EstimationError -> exit 1).
     """
     from georef_fg.evaluation.summary import format_summary_table
@@ -736,6 +937,11 @@ def run_from_cli(source: Path, out: Path, estimators: Sequence[str] | None = Non
     dataset_path, scenario = resolve_source(Path(source), Path(out), epochs, progress)
     dataset = load_dataset(dataset_path, epochs=epochs)
     cfg = load_run_config(dataset, scenario, config)
+    if checkpoint_every is not None:
+        if int(checkpoint_every) < 0:
+            raise ConfigError(f"checkpoint period must be >= 0 epochs, got {checkpoint_every}",
+                              "--checkpoint-every")
+        cfg = cfg.model_copy(update={"checkpoint_every_epochs": int(checkpoint_every)})
     seed = None
     if scenario is not None:
         from georef_fg.sim.config import load_scenario

@@ -24,6 +24,7 @@ EPOCHS = 4
 FAULTS = """
 [simulation.faults]
 clutter_share = 0.2
+clutter_kind = "scatter"
 clutter_offset_m = [0.2, 1.0]
 missing_building = "UC_E02"
 moved_facade = "UC_W00_wall0"
@@ -55,7 +56,7 @@ def pair(tmp_path_factory):
     clean = simulate(_scenario(tmp, "clean", ""), tmp / "clean", epochs=EPOCHS, progress=False)
     bad = simulate(_scenario(tmp, "bad", FAULTS), tmp / "bad", epochs=EPOCHS, progress=False)
     return load_dataset(clean), load_dataset(bad), FaultsConfig(
-        clutter_share=0.2, missing_building="UC_E02", moved_facade="UC_W00_wall0", moved_facade_m=0.5,
+        clutter_share=0.2, clutter_kind="scatter", missing_building="UC_E02", moved_facade="UC_W00_wall0", moved_facade_m=0.5,
         tilted_facade="UC_W01_wall0", tilted_facade_deg=2.0, pose_outlier_m=(100.0, -20.0, 5.0),
         pose_outlier_start_s=0.01, pose_outlier_duration_s=0.02)
 
@@ -202,7 +203,7 @@ def test_add_clutter_unit_share_of_facade():
     pts, frac = np.concatenate([on, far]), np.linspace(0, 1, 200)
     I, z = np.eye(3), np.zeros(3)
     for share_of, expect in (("all", 40), ("facade", 20)):
-        fc = FaultsConfig(clutter_share=0.2, clutter_share_of=share_of)
+        fc = FaultsConfig(clutter_share=0.2, clutter_share_of=share_of, clutter_kind="scatter")
         p2, f2, n = faults.add_clutter(pts, frac, I, z, z, I, model, fc, np.random.default_rng(2))
         assert n == expect and len(p2) == 200 + expect
         assert np.all(np.diff(f2) >= 0)                                  # times stay sorted
@@ -210,3 +211,116 @@ def test_add_clutter_unit_share_of_facade():
         assert len(extra) == expect
         assert np.all((extra[:, 0] >= 5 - 1.0 - 1e-9) & (extra[:, 0] <= 5 - 0.2 + 1e-9))   # in front, sensor side
         assert np.all(np.isin(np.round(extra[:, 1:], 9), np.round(on[:, 1:], 9)).all(axis=1))  # seeded on the wall
+
+
+# ------------------------------------------------------------------------------------------------------------
+# clutter objects (clutter_kind = "objects", the default): panels in front of the walls occlude rays
+# ------------------------------------------------------------------------------------------------------------
+OBJECTS = """
+[simulation.faults]
+clutter_share = 0.2
+clutter_offset_m = [0.2, 1.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def objects_pair(tmp_path_factory):
+    from georef_fg.sim.config import load_scenario
+    from georef_fg.sim.scenarios import build_world, building_model, rng_for
+
+    tmp = tmp_path_factory.mktemp("clutter_objects")
+    clean = simulate(_scenario(tmp, "clean", ""), tmp / "clean", epochs=EPOCHS, progress=False)
+    scen = _scenario(tmp, "obj", OBJECTS)
+    bad = load_dataset(simulate(scen, tmp / "obj", epochs=EPOCHS, progress=False))
+    cfg = load_scenario(scen)
+    world = build_world(cfg, cfg.seed, scen, bad.frame)
+    objs = faults.ClutterObjects(building_model(world, bad.frame, "x").select(("wall",)), cfg.simulation.faults,
+                                 rng_for(cfg.seed, "fault_clutter_objects"))
+    objs.set_coverage(bad.metadata["faults"]["clutter_coverage"])
+    return load_dataset(clean), bad, cfg.simulation.faults, objs
+
+
+def _panel_distance(objs, q):
+    """(N,) for world points q (N,3): distance to the nearest ACTIVE panel rectangle (m)."""
+    C = objs.corners[objs.active]
+    o, e1, e2 = C[:, 0], C[:, 1] - C[:, 0], C[:, 3] - C[:, 0]
+    L1, L2 = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
+    u1, u2 = e1 / L1[:, None], e2 / L2[:, None]
+    n = np.cross(u1, u2)
+    D = q[:, None, :] - o[None]
+    a = np.clip(np.einsum("pkj,kj->pk", D, u1), 0, L1)
+    b = np.clip(np.einsum("pkj,kj->pk", D, u2), 0, L2)
+    off = np.einsum("pkj,kj->pk", D, n)
+    inplane = D - a[..., None] * u1 - b[..., None] * u2 - off[..., None] * n
+    return np.sqrt(np.min(off ** 2 + np.einsum("pkj,pkj->pk", inplane, inplane), axis=1))
+
+
+def test_clutter_objects_replace_points_on_their_rays(objects_pair):
+    """Objects occlude: per scanner and epoch the same number of points as the clean scan; a changed point lies
+    on the clean point's ray (same scanner-frame direction), nearer to the sensor, on an active panel; the share
+    of changed points is the one written to the metadata."""
+    clean, bad, fc, objs = objects_pair
+    changed = total = 0
+    for ec, eb in zip(clean.iter_epochs(), bad.iter_epochs()):
+        assert len(ec.points_s) == len(eb.points_s) and np.array_equal(ec.scanner_id, eb.scanner_id)
+        pc, pb = np.asarray(ec.points_s), np.asarray(eb.points_s)
+        rc, rb = np.linalg.norm(pc, axis=1), np.linalg.norm(pb, axis=1)
+        ch = np.abs(rc - rb) > 1e-3
+        assert ch.any()
+        # same direction (LAZ quantisation 1e-4 m: direction to ~1e-5 at ranges >= 2 m)
+        cosang = np.einsum("ij,ij->i", pc[ch], pb[ch]) / (rc[ch] * rb[ch])
+        assert np.all(cosang > 1 - 1e-8)
+        assert np.all(rb[ch] < rc[ch] - faults.OCCLUSION_MARGIN_M + 0.03)    # nearer (+ 5 mm range noise)
+        qw = _world_points(bad, eb)[ch]
+        assert np.all(_panel_distance(objs, qw[:400]) < 0.025)              # on an active panel (3 sigma noise)
+        changed += int(ch.sum())
+        total += len(pb)
+    assert changed == bad.metadata["faults"]["clutter_points_written"]
+    assert bad.metadata["faults"]["clutter_share_written"] == pytest.approx(changed / total)
+
+
+def test_clutter_objects_in_front_of_walls_and_persistent():
+    """Panels: parallel to their wall, U(offset) in front of it along the outward normal, inside the wall's
+    extent; nested coverages (a larger coverage keeps every panel of a smaller one); share_of = "facade" sets
+    the coverage to the share; the calibration finds the coverage for a target share of the pilot rays."""
+    from georef_fg.objectspace.building import build_model, facade_from_rings
+
+    wall = facade_from_rings("w", "wall", "b", [[5, -10, 0], [5, -10, 10], [5, 10, 10], [5, 10, 0]])
+    model = build_model([wall], orient=False)          # normal -x: the outside is x < 5
+    n = model.facades[0].plane.n
+    assert np.allclose(n, [-1, 0, 0])
+    fc = FaultsConfig(clutter_share=0.3, clutter_share_of="facade", clutter_offset_m=(0.2, 1.0))
+    objs = faults.ClutterObjects(model, fc, np.random.default_rng(5))
+    assert objs.coverage == pytest.approx(0.3)
+    C = objs.corners
+    x = C[..., 0]
+    assert np.allclose(x, x[:, :1])                                 # each panel parallel to the wall
+    assert np.all((5 - x[:, 0] >= 0.2) & (5 - x[:, 0] <= 1.0))      # 0.2 .. 1 m in front (outside)
+    assert np.all((C[..., 1] >= -10 - 1e-9) & (C[..., 1] <= 10 + 1e-9) & (C[..., 2] >= -1e-9)
+                  & (C[..., 2] <= 10 + 1e-9))
+    area = np.linalg.norm(C[:, 1] - C[:, 0], axis=1) * np.linalg.norm(C[:, 3] - C[:, 0], axis=1)
+    assert area.sum() == pytest.approx(200.0)                        # the cells tile the wall
+    a1 = objs.active.copy()
+    objs.set_coverage(0.6)
+    assert np.all(objs.active[a1])                                   # nested
+    # rays from x = 0 to a grid of wall points: occluded share = covered share of the wall (panels in front
+    # of a wall seen head-on from 5 m: the shadow is the panel scaled by 5 / (5 - d), so a bit more)
+    yy, zz = np.meshgrid(np.linspace(-9.9, 9.9, 100), np.linspace(0.1, 9.9, 50))
+    P = np.column_stack([np.full(yy.size, 5.0), yy.ravel(), zz.ravel()])
+    O = np.tile([0.0, 0.0, 5.0], (len(P), 1))
+    D = P - O
+    R = np.linalg.norm(D, axis=1)
+    D /= R[:, None]
+    c = objs.calibrate([(O, D, R)], 0.25)
+
+    def share() -> float:
+        return float(np.mean(objs.occluded_range(O, D) < R - faults.OCCLUSION_MARGIN_M))
+
+    # the smallest coverage reaching the share: one panel less stays below (a panel shadows <= 5 % here)
+    assert 0.25 <= share() < 0.30
+    covered = area[objs.active].sum() / 200.0
+    assert 0.15 < covered < 0.30 and objs.coverage == c              # about the occluded share
+    objs.set_coverage(c - 1e-6)
+    assert share() < 0.25
+    with pytest.raises(ConfigError, match="clutter_share"):
+        faults.ClutterObjects(model, FaultsConfig(clutter_share=1.5), np.random.default_rng(0))

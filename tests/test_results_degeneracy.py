@@ -37,7 +37,7 @@ def test_not_analysed_is_empty_and_old_files_still_read(tmp_path):
     assert rio.read_trajectory_csv(p).degenerate_axes == ("",) * 4
     # a file of the 15 ARCHITECTURE columns only (written before the column existed)
     old = tmp_path / "trajectory_old.csv"
-    old.write_text("\n".join(ln.rsplit(",", 1)[0] for ln in p.read_text().splitlines()) + "\n")
+    old.write_text("\n".join(",".join(ln.split(",")[:15]) for ln in p.read_text().splitlines()) + "\n")
     assert rio.read_trajectory_csv(old).degenerate_axes is None
     assert read_trajectory(old).degenerate_axes is None
 

@@ -32,12 +32,14 @@ def test_csv_header_and_row_format(tmp_path):
                                         np.radians(0.3) ** 2])[None], np.array([812]), np.array([17]))
     p = rio.write_trajectory_csv(tmp_path / "trajectory_x.csv", tab)
     lines = p.read_text().splitlines()
-    # ARCHITECTURE.md's 15 columns first and in order, then the degeneracy labels (empty: not analysed)
+    # ARCHITECTURE.md's 15 columns first and in order, then the degeneracy labels and the robustness counts
+    # (empty: not analysed / not available)
     assert lines[0] == ("time,east,north,up,omega_deg,phi_deg,kappa_deg,sigma_east,sigma_north,sigma_up,"
-                        "sigma_omega_deg,sigma_phi_deg,sigma_kappa_deg,n_points,n_planes,degenerate_axes")
+                        "sigma_omega_deg,sigma_phi_deg,sigma_kappa_deg,n_points,n_planes,degenerate_axes,"
+                        "n_rejected,n_downweighted")
     assert tuple(lines[0].split(",")[:15]) == rio.TRAJECTORY_COLUMNS
     v = lines[1].split(",")
-    assert len(v) == 16 and v[15] == ""
+    assert len(v) == 18 and v[15:] == ["", "", ""]
     assert v[0] == "0.500000" and v[1] == "500000.123456" and v[2] == "5700000.500000"
     assert float(v[4]) == pytest.approx(1.0, abs=1e-9) and float(v[6]) == pytest.approx(90.0, abs=1e-9)
     assert [float(x) for x in v[7:13]] == pytest.approx([0.1, 0.2, 0.3, 0.1, 0.2, 0.3], rel=1e-6)

@@ -68,9 +68,11 @@ def test_riegl_deviation_grows_to_10_25_cm(canyon_truth):
     tau = canyon_truth.times_s - canyon_truth.times_s[0]
     early = np.abs(d[tau < 1.0]).max(axis=0)
     late = np.abs(d[tau > 23.0]).mean(axis=0)
-    assert np.all(early < 0.05)                       # a few cm at the start
-    assert 0.10 <= late[0] <= 0.25 and 0.10 <= late[2] <= 0.25   # east and up grow to ~17 cm
-    assert late[1] < 0.06                             # north small
+    assert early[0] < 0.05 and early[2] < 0.05        # east and up: a few cm at the start ...
+    assert 0.10 <= late[0] <= 0.25 and 0.10 <= late[2] <= 0.25   # ... growing to ~17 cm
+    # north (the driving direction) does not grow: ~10 cm from the start (thesis Fig. 5.17a, decisions.md 13)
+    north_early = d[tau < 8.0, 1].mean()
+    assert 0.08 <= north_early <= 0.12 and abs(late[1] - north_early) < 0.03
     assert abs(d[tau < 1.0, 2]).mean() < 0.01        # altitude virtually zero at the beginning
     # the jump between 8 and 9 s: 1-2 cm per axis (east down, north and up up)
     before = d[(tau > 8.3) & (tau < 8.5)].mean(axis=0)

@@ -104,6 +104,147 @@ def test_pool_and_dask_local_cluster_identical(pool_run, tmp_path):
     assert _numbers(res2.rows) == _numbers(res.rows)       # bit-identical, independent simulations
 
 
+def _tasks(out: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(out.rglob(TASK_FILE))]
+
+
+@pytest.mark.slow
+def test_pose_realisations_share_the_scans(pool_run):
+    """realise = "pose_information" (the default): one base simulation; per seed a dataset whose scans are
+    links to the base's (same inode) and whose artificial pose differs; variants that differ only in
+    estimation settings use the same realisation datasets."""
+    from georef_fg.io.dataset import load_dataset
+
+    study, res = pool_run
+    assert load_study(study).settings.realise == "pose_information"
+    out = res.out_dir
+    tasks = _tasks(out)
+    bases = {t["task"]["base_key"] for t in tasks}
+    assert len(bases) == 1
+    base = out / "datasets" / bases.pop()
+    by_seed = {}
+    for t in tasks:
+        by_seed.setdefault(t["task"]["seed"], set()).add(t["task"]["sim_key"])
+    assert len(by_seed) == 3 and all(len(k) == 1 for k in by_seed.values())   # base and tight share
+    dirs = sorted(p for p in (out / "datasets").iterdir() if p.is_dir() and not p.name.startswith("."))
+    assert len(dirs) == 1 + 3                                                  # base + 3 realisations
+    ref = load_dataset(base)
+    poses = []
+    for keys in by_seed.values():
+        ds = out / "datasets" / next(iter(keys))
+        for sc in ref.scanners:
+            a, b = (ds / sc.file).stat(), (base / sc.file).stat()
+            assert (a.st_ino, a.st_dev) == (b.st_ino, b.st_dev) or (ds / sc.file).resolve() == (base / sc.file)
+        for f in ("model.gml", "dtm.tif", "reference_laser_tracker.csv", "truth/trajectory.csv"):
+            assert (ds / f).read_bytes() == (base / f).read_bytes()
+        d = load_dataset(ds)
+        assert np.array_equal(d.reference.xyz, ref.reference.xyz) and np.array_equal(d.truth.t, ref.truth.t)
+        poses.append((d.pose_info.t, d.initial_pose.t))
+        assert not np.array_equal(d.pose_info.t, ref.pose_info.t)
+    for i in range(3):
+        for j in range(i):
+            assert np.abs(poses[i][0] - poses[j][0]).min() > 0.0               # every epoch re-drawn
+            assert np.abs(poses[i][1] - poses[j][1]).min() > 0.0               # and the initial pose
+    meta = load_dataset(out / "datasets" / next(iter(by_seed[min(by_seed)]))).metadata["realisation"]
+    assert meta["pose_seed"] == min(by_seed) and meta["base_seed"] == 20201
+
+
+@pytest.mark.slow
+def test_cached_task_path_equals_plain_pipeline(pool_run, tmp_path):
+    """What a worker runs (the base's parsed dataset, its prepared scans, the realisation's pose information)
+    gives the same dataset, epochs and numbers as reading the realisation dataset on its own."""
+    from georef_fg.io.dataset import load_dataset
+    from georef_fg.pipeline import prepare_epochs_with_stats, run
+    from georef_fg.sim.config import load_scenario
+    from georef_fg.studies.runner import prepared_epochs, realised_dataset
+
+    study, res = pool_run
+    t = next(t for t in _tasks(res.out_dir) if t["task"]["variant"] == "tight" and t["task"]["realisation"] == 1)
+    ds_dir = res.out_dir / "datasets" / t["task"]["sim_key"]
+    base = res.out_dir / "datasets" / t["task"]["base_key"]
+    plain = load_dataset(ds_dir, epochs=8)
+    cached = realised_dataset(ds_dir, base, 8)
+    for f in ("pose_info", "truth"):
+        a, b = getattr(plain, f), getattr(cached, f)
+        assert np.array_equal(a.times_s, b.times_s) and np.array_equal(a.t, b.t) and np.array_equal(a.theta, b.theta)
+    assert plain.metadata == cached.metadata and plain.root == cached.root
+    assert np.array_equal(plain.initial_pose.t, cached.initial_pose.t)
+    assert np.array_equal(plain.initial_pose.theta, cached.initial_pose.theta)
+    cfg = load_scenario(SCENARIO).estimation.model_copy(
+        update={"measurement": load_scenario(SCENARIO).estimation.measurement.model_copy(
+            update={"sigma_ls_model_m": 0.1})})
+    e1, _ = prepare_epochs_with_stats(plain, cfg, 8)
+    e2, _ = prepared_epochs(cached, base, cfg, 8)
+    assert len(e1) == len(e2) == 8
+    for x, y in zip(e1, e2):
+        assert np.array_equal(x.points_b, y.points_b) and np.array_equal(x.scanner_id, y.scanner_id)
+        assert np.array_equal(x.pose_obs.t, y.pose_obs.t) and np.array_equal(x.pose_obs.theta, y.pose_obs.theta)
+        assert x.pose_obs.sigma_position_m == y.pose_obs.sigma_position_m
+    r = run(plain, cfg, ["lkf", "iekf"], tmp_path / "plain", epochs=8)
+    got = {row["estimator"]: row for row in t["rows"]}
+    for name, e in r.summary["estimators"].items():
+        for axis in ("east", "north", "up"):
+            assert e["rmse_m"][axis] == got[name][f"rmse_{axis}"], (name, axis)
+
+
+def test_pose_realisation_with_the_base_seed_is_the_simulation(tmp_path):
+    """The re-draw is the simulator's: with seed = the scenario's seed it writes the base simulation's
+    pose_information.csv, bad-epoch list and initial pose byte for byte; another seed changes every epoch's
+    pose and the initial pose, and nothing else."""
+    import tomllib
+
+    from georef_fg.io.dataset import load_dataset
+    from georef_fg.sim.config import load_scenario
+    from georef_fg.sim.realisation import write_pose_realisation
+    from georef_fg.sim.scenarios import simulate
+
+    base = simulate(SCENARIO, tmp_path / "base", epochs=5, progress=False)
+    cfg = load_scenario(SCENARIO)
+    same = write_pose_realisation(base, cfg, SCENARIO, tmp_path / "same", cfg.seed)
+    for f in ("pose_information.csv", "truth/artificial_bad_epochs.csv"):
+        assert (same / f).read_bytes() == (base / f).read_bytes(), f
+    docs = [tomllib.loads((d / "dataset.toml").read_text()) for d in (base, same)]
+    assert docs[0]["initial_pose"] == docs[1]["initial_pose"]
+    other = write_pose_realisation(base, cfg, SCENARIO, tmp_path / "other", 12345)
+    a, b = load_dataset(base), load_dataset(other)
+    assert b.n_epochs == 5 and np.all(np.abs(a.pose_info.t - b.pose_info.t) > 0)
+    assert np.all(a.initial_pose.t != b.initial_pose.t)
+    ta = tomllib.loads((other / "dataset.toml").read_text())
+    for k in ("frame", "epochs", "scanners", "model", "dtm", "reference", "truth"):
+        assert ta[k] == docs[0][k], k
+    assert (other / "scans" / "riegl_left.laz").samefile(base / "scans" / "riegl_left.laz")
+
+
+def test_dataset_keys_follow_what_the_simulation_depends_on(tmp_path):
+    """Estimation sweeps reuse the datasets; pose-only simulation sweeps re-draw the poses on the same base;
+    any other simulation value gets its own base; realise = "full" simulates per seed."""
+    from georef_fg.studies.runner import make_tasks
+
+    text = (STUDY + '[variants.wide_pose]\n"simulation.poses.artificial.sigma_position_m" = 2.0\n'
+            '"simulation.poses.initial.sigma_scale" = 2.0\n'
+            '[variants.wet]\n"simulation.world.effects.facade_offset_sigma_m" = 0.1\n'
+            '"estimation.initial.position_m" = 0.3\n')
+    study = load_study(_write(tmp_path, text))
+    tasks = make_tasks(study, tmp_path / "out")
+    by = {(t["variant"], t["realisation"]): t for t in tasks}
+    for r in range(3):
+        base, tight, wide, wet = (by[(v, r)] for v in ("base", "tight", "wide_pose", "wet"))
+        assert base["sim_key"] == tight["sim_key"] and base["base_key"] == tight["base_key"]
+        assert wide["base_key"] == base["base_key"] and wide["sim_key"] != base["sim_key"]
+        assert wet["base_key"] != base["base_key"]
+        assert wet["base_doc"]["estimation"] == base["base_doc"]["estimation"]   # no estimation override
+    assert len({by[("base", r)]["sim_key"] for r in range(3)}) == 3
+    full = load_study(_write(tmp_path, text.replace("epochs = 8\n", 'epochs = 8\nrealise = "full"\n')))
+    ft = {(t["variant"], t["realisation"]): t for t in make_tasks(full, tmp_path / "out2")}
+    for r in range(3):
+        assert ft[("base", r)]["sim_key"] == ft[("tight", r)]["sim_key"]
+        assert ft[("wide_pose", r)]["sim_key"] != ft[("base", r)]["sim_key"]
+        assert "base_key" not in ft[("base", r)]
+    assert len({ft[("base", r)]["sim_key"] for r in range(3)}) == 3
+    with pytest.raises(ConfigError, match="pose information"):
+        load_study(_write(tmp_path, STUDY + '"simulation.poses.pose_information" = "none"\n'))
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

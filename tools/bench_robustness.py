@@ -6,14 +6,20 @@
 
 Datasets (simulated once, cached in results/.cache; same seed, world, trajectory and scans):
   clean   scenarios/urban_canyon_artificial.toml
-  faulted scenarios/faults/urban_canyon_artificial_clutter_moved.toml (20 % clutter points 0.2-1 m in front of
-          the facades + facade UC_W00_wall0 moved by 0.5 m in the model)
+  faulted scenarios/faults/urban_canyon_artificial_clutter_moved.toml (20 % of all points are clutter: objects
+          0.2-1 m in front of the walls occluding them, georef_fg/sim/faults.py; + facade UC_W00_wall0 moved by
+          0.5 m in the model)
   burst   scenarios/faults/urban_canyon_artificial_pose_burst.toml (pose information +100 m east, 10 s .. 11 s)
-Each dataset is run with the scenario's estimation config ("non-robust") and with the robust settings
-("robust": graph.robust_kernel = huber on the point factors, graph.robust_pose_prior = true, iekf
-innovation_gate_k = --gate-k). Printed per estimator and setting: 3-D RMSE (laser tracker reference) clean and
-faulted, rise in %, and the maximum 3-D position deviation of the burst run from the clean run (cm, over all
-epochs, so during and after the burst; the burst epochs must be within --epochs). JSON with all numbers.
+Each dataset is run with three settings of the scenario's estimation config:
+  non-robust  as in the scenario file;
+  kernels     graph.robust_kernel = --kernel on the point factors (per facade group), graph.robust_pose_prior
+              = true, iekf.innovation_gate_k = --gate-k;
+  robust      kernels + the robust gates of the assignment (assignment.occluder_test = true,
+              assignment.facade_consensus = true; georef_fg/objectspace/robust_gates.py).
+Printed per estimator and setting: 3-D RMSE (laser tracker reference) clean and faulted, rise in %, and the
+maximum 3-D position deviation of the burst run from the clean run (cm, over all epochs, so during and after
+the burst; the burst epochs must be within --epochs); the clutter share of the faulted dataset (of all points
+written). JSON with all numbers.
 """
 from __future__ import annotations
 
@@ -32,10 +38,14 @@ SCENARIOS = {"clean": REPO / "scenarios" / "urban_canyon_artificial.toml",
              "burst": REPO / "scenarios" / "faults" / "urban_canyon_artificial_pose_burst.toml"}
 
 
-def robust_config(cfg, gate_k: float, kernel: str):
+def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True):
+    """The "kernels" (gates=False) or "robust" settings of the module docstring."""
     graph = cfg.graph.model_copy(update={"robust_kernel": kernel, "robust_pose_prior": True})
     iekf = cfg.iekf.model_copy(update={"innovation_gate_k": gate_k})
-    return cfg.model_copy(update={"graph": graph, "iekf": iekf})
+    upd = {"graph": graph, "iekf": iekf}
+    if gates:
+        upd["assignment"] = cfg.assignment.model_copy(update={"occluder_test": True, "facade_consensus": True})
+    return cfg.model_copy(update=upd)
 
 
 def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str, out_root: Path) -> dict:
@@ -46,14 +56,21 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
     from georef_fg.sim.config import load_scenario
 
     settings = {}
+    clutter: dict = {}
     runs: dict = {}
     positions: dict = {}
     for ds_name, scen in SCENARIOS.items():
         sc = load_scenario(scen)
         settings.setdefault("non-robust", sc.estimation)
+        settings.setdefault("kernels", robust_config(sc.estimation, gate_k, kernel, gates=False))
         settings.setdefault("robust", robust_config(sc.estimation, gate_k, kernel))
         ds_path = simulate_cached(scen, REPO / "results" / ".cache", epochs=epochs, progress=False)
         dataset = load_dataset(ds_path, epochs=epochs)
+        faults_meta = (dataset.metadata or {}).get("faults") or {}
+        if ds_name == "faulted":
+            clutter = {"clutter_share_written": faults_meta.get("clutter_share_written"),
+                       "clutter_coverage": faults_meta.get("clutter_coverage"),
+                       "clutter_kind": faults_meta.get("clutter_kind")}
         for st_name, cfg in settings.items():
             t0 = time.perf_counter()
             res = run(dataset, cfg, estimators, out_root / f"{ds_name}-{st_name}", epochs=epochs, progress=False,
@@ -85,6 +102,7 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
                 row["burst_max_dev_after_start_m"] = float(dev[after].max()) if after.any() else None
             table.append(row)
     return {"epochs": epochs, "estimators": estimators, "gate_k": gate_k, "robust_kernel": kernel,
+            "clutter": clutter,
             "git_revision": git_revision(), "scenarios": {k: str(v) for k, v in SCENARIOS.items()},
             "burst": burst.model_dump(mode="json"),
             "runs": [{"dataset": k[0], "setting": k[1], "estimator": k[2], **v} for k, v in runs.items()],
@@ -97,8 +115,12 @@ def format_table(result: dict) -> str:
 
     head = (f"{'estimator':<12}{'setting':<12}{'RMSE clean cm':>14}{'RMSE fault cm':>14}{'rise %':>9}"
             f"{'burst max dev cm':>18}")
+    cl = result.get("clutter") or {}
+    share = cl.get("clutter_share_written")
     lines = [f"urban canyon (artificial pose), epochs {result['epochs'] or 'all'}; faulted = "
-             f"{Path(result['scenarios']['faulted']).name}; burst = {result['burst']['pose_outlier_m']} m for "
+             f"{Path(result['scenarios']['faulted']).name} (clutter {cl.get('clutter_kind')}: "
+             f"{'-' if share is None else format(100 * share, '.1f')} % of all points); burst = "
+             f"{result['burst']['pose_outlier_m']} m for "
              f"{result['burst']['pose_outlier_duration_s']} s at {result['burst']['pose_outlier_start_s']} s",
              head, "-" * len(head)]
     for r in result["table"]:

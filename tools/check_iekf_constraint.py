@@ -3,8 +3,9 @@
 Usage: .venv/bin/python tools/check_iekf_constraint.py DATASET_DIR [--facade ID] [--epochs N]
        [--relation vertical|parallel|orthogonal] [--reference ID] [--method projection|perfect_measurement]
 The facade defaults to the dataset's first metadata["constraint_facade_candidates"]. Prints the estimated plane
-against the true-world plane (the model plane if the truth world is not available), the cross-track (east)
-RMSE against the truth with and without the constraint facade, and the epochs it was active.
+against the true wall face (georef_fg.evaluation.planes; the model plane if the truth world is not available),
+the cross-track (east) RMSE against the truth with and without the constraint facade, and the epochs it was
+active.
 """
 from __future__ import annotations
 
@@ -19,28 +20,18 @@ from georef_fg.io.dataset import load_dataset
 from georef_fg.pipeline import epoch_interval, get_assigner, make_context, prepare_epochs
 
 
-def true_plane(ds, fid: str, band_m: float = 0.3):
-    """Least-squares plane of the true-world mesh (truth/true_world.ply) near the model facade: triangle
-    centroids within band_m of the model plane and inside the facade polygon's box; None if unavailable."""
+def true_plane(ds, fid: str):
+    """The true wall face of the facade (georef_fg.evaluation.planes.true_facade_plane on truth/true_world.ply:
+    the wall's own triangles, without window reveals and balconies); None if unavailable."""
     f = ds.metadata.get("true_world_file")
     if not f:
         return None
     from georef_fg._o3d import o3d
-    from georef_fg.conventions import Plane
+    from georef_fg.evaluation.planes import true_facade_plane
 
     mesh = o3d.io.read_triangle_mesh(str(ds.root / f))
-    V, T = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
-    if not len(T):
-        return None
-    C = V[T].mean(axis=1)
     fac = ds.model.facade(fid)
-    lo, hi = fac.polygon.min(axis=0) - band_m, fac.polygon.max(axis=0) + band_m
-    near = (np.abs(fac.plane.signed_distance(C)) < band_m) & np.all((C >= lo) & (C <= hi), axis=1)
-    if near.sum() < 3:
-        return None
-    # area-weighted: sample triangle vertices of the selected triangles
-    pl, _ = Plane.fit(V[np.unique(T[near])])
-    return pl if pl.n @ fac.plane.n > 0 else pl.flipped()
+    return true_facade_plane(np.asarray(mesh.vertices), np.asarray(mesh.triangles), fac.polygon, fac.plane)
 
 
 def observed_true_plane(ds, cfg, epochs, fid: str, n_epochs: int = 40):
@@ -105,14 +96,21 @@ def main() -> None:
                   f"(the model is generalised: compare with the true world plane)")
             tp = true_plane(ds, fid)
             if tp is not None:
-                ang_t = math.degrees(math.acos(min(1.0, abs(float(nd[:3] @ tp.n)))))
-                print(f"  true-world plane (mesh fit) n={np.round(tp.n, 6)} d={tp.d:.4f}: estimate off by "
-                      f"{ang_t:.4f} deg, {nd[3] - tp.d:+.4f} m")
+                from georef_fg.evaluation.planes import plane_errors
+
+                e = plane_errors(nd[:3], nd[3], tp)
+                print(f"  true wall face n={np.round(tp.plane.n, 6)} d={tp.plane.d:.4f} (tilt "
+                      f"{math.degrees(math.asin(abs(tp.plane.n[2]))):.4f} deg): estimate off by {e['angle_deg']:.4f} "
+                      f"deg, {100 * e['distance_m']:+.2f} cm at the face's centre, max {100 * e['max_distance_m']:.2f} "
+                      f"cm over its corners")
             op = observed_true_plane(ds, base, epochs, fid)
             if op is not None:
                 ang_o = math.degrees(math.acos(min(1.0, abs(float(nd[:3] @ op.n)))))
+                c = tp.centroid if tp is not None else None
+                off = ("" if c is None else
+                       f", {100 * (float(nd[:3] @ c - nd[3]) - float(op.n @ c - op.d)):+.2f} cm at the face's centre")
                 print(f"  its points placed with the true pose: plane n={np.round(op.n, 6)} d={op.d:.4f}: estimate "
-                      f"off by {ang_o:.4f} deg, {nd[3] - op.d:+.4f} m")
+                      f"off by {ang_o:.4f} deg{off}")
             print(f"  |n|-1 = {np.linalg.norm(nd[:3]) - 1:.2e}, n_z = {nd[2]:.2e}, sigmas {np.round(d['constraint_plane_sigmas'].get(fid, []), 6)}")
             print(f"  initialised at epoch {d['constraint_init_epoch'].get(fid)}, active in "
                   f"{int(d['constraint_active'].sum())} of {res.epochs} epochs")

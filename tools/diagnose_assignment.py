@@ -8,7 +8,10 @@ is a model-vs-world bias that pulls the estimate), the along-track information s
 and the along-track pull (the along-track shift a single-epoch least-squares solution gets from this plane's
 biases, sum(n.u r)/sum over all planes of (n.u)^2 sigma^-2), and which true-world object the points hit
 (terrain, wall, roof, detail = recess/protrusion/window reveal, clutter = parked cars, posts, bins), found as
-the label of the nearest true-mesh triangle (the world is rebuilt from the scenario and seed).
+the label of the nearest true-mesh triangle (the world is rebuilt from the scenario and seed); in a dataset with
+clutter objects (issue 8, [simulation.faults] clutter_kind = "objects") points within 3 cm of an active clutter
+panel are labelled "fault" (the panels are rebuilt from the scenario, seed and the coverage in the metadata).
+--occluder-test / --consensus replay with the robust gates of objectspace/robust_gates.py.
 
 Usage:
   .venv/bin/python tools/diagnose_assignment.py scenarios/urban_canyon_artificial.toml \
@@ -25,7 +28,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-LABELS = ("terrain", "wall", "roof", "detail", "clutter")
+LABELS = ("terrain", "wall", "roof", "detail", "clutter", "fault")
 
 
 def _true_world_labels(scenario: Path, dataset):
@@ -44,12 +47,33 @@ def _true_world_labels(scenario: Path, dataset):
     mesh.triangle.indices = o3d.core.Tensor(np.asarray(w.true_triangles, np.int32))
     scene.add_triangles(mesh)
     labels = np.asarray(w.true_labels)
+    panels = None
+    meta = (dataset.metadata or {}).get("faults") or {}
+    fc = cfg.simulation.faults
+    if fc.clutter_share > 0 and fc.clutter_kind == "objects" and meta.get("clutter_coverage"):
+        from georef_fg.sim import faults
+        from georef_fg.sim.scenarios import building_model, rng_for
+
+        objs = faults.ClutterObjects(building_model(w, dataset.frame, "clutter").select(("wall",)), fc,
+                                     rng_for(seed, "fault_clutter_objects"), scenario)
+        objs.set_coverage(float(meta["clutter_coverage"]))
+        C = objs.corners[objs.active].astype(np.float32)
+        if len(C):
+            q = 4 * np.arange(len(C))[:, None]
+            panels = o3d.t.geometry.RaycastingScene()
+            panels.add_triangles(o3d.core.Tensor(C.reshape(-1, 3)),
+                                 o3d.core.Tensor(np.concatenate([q + [0, 1, 2], q + [0, 2, 3]]).astype(np.uint32)))
 
     def closest(pw: np.ndarray):
         r = scene.compute_closest_points(o3d.core.Tensor(np.asarray(pw, np.float32)))
         tri = r["primitive_ids"].numpy().astype(np.int64)
         d = np.linalg.norm(r["points"].numpy() - pw, axis=1)
-        return labels[tri], d
+        lab = labels[tri]
+        if panels is not None:
+            rp = panels.compute_closest_points(o3d.core.Tensor(np.asarray(pw, np.float32)))
+            on = np.linalg.norm(rp["points"].numpy() - pw, axis=1) < 0.03
+            lab = np.where(on, LABELS.index("fault"), lab)
+        return lab, d
     return closest
 
 
@@ -68,6 +92,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-surface-angle", type=float, default=None,
                     help="override assignment.max_surface_angle_deg (90: surface test off)")
     ap.add_argument("--no-world", action="store_true", help="skip the true-world labels (faster)")
+    ap.add_argument("--occluder-test", action="store_true", help="assignment.occluder_test = true")
+    ap.add_argument("--consensus", action="store_true", help="assignment.facade_consensus = true")
     a = ap.parse_args(argv)
 
     from georef_fg.conventions import Pose
@@ -83,7 +109,14 @@ def main(argv=None) -> int:
     if a.max_surface_angle is not None:
         cfg = cfg.model_copy(update={"assignment": cfg.assignment.model_copy(
             update={"max_surface_angle_deg": a.max_surface_angle})})
+    upd = {k: True for k, on in (("occluder_test", a.occluder_test), ("facade_consensus", a.consensus)) if on}
+    if upd:
+        cfg = cfg.model_copy(update={"assignment": cfg.assignment.model_copy(update=upd)})
     asg = PlaneAssigner.from_config(ds.model, ds.dtm, cfg)
+    if cfg.assignment.facade_consensus:
+        from georef_fg.objectspace.robust_gates import ConsensusAssigner
+
+        asg = ConsensusAssigner(asg, cfg.assignment)
     tr = ds.truth
     closest = None if a.no_world else _true_world_labels(a.scenario, ds)
     sp, sr = a.sigma_pos, np.radians(a.sigma_rot_deg)
@@ -108,7 +141,7 @@ def main(argv=None) -> int:
                 continue
             s = np.concatenate(r["s"])
             lab = np.concatenate(r["lab"]) if r["lab"] else np.zeros(0, int)
-            hits = " ".join(f"{LABELS[i]}:{np.mean(lab == i) * 100:.0f}%" for i in range(5)
+            hits = " ".join(f"{LABELS[i]}:{np.mean(lab == i) * 100:.0f}%" for i in range(len(LABELS))
                             if lab.size and np.any(lab == i))
             print(f"{pid:24s} {len(s) / n_ep:7.1f} {r['n'][0]:6.3f} {r['n'][1]:6.3f} {r['n'][2]:6.3f} "
                   f"{s.mean() * 100:9.1f} {s.std() * 100:7.1f} {r['info'] / info_tot * 100:6.1f} "
@@ -119,7 +152,7 @@ def main(argv=None) -> int:
             info = sum(r["info"] for r in dt)
             pull = sum(r["pull"] for r in dt)
             lab = np.concatenate([np.concatenate(r["lab"]) for r in dt if r["lab"]]) if closest else np.zeros(0)
-            hits = " ".join(f"{LABELS[i]}:{np.mean(lab == i) * 100:.0f}%" for i in range(5)
+            hits = " ".join(f"{LABELS[i]}:{np.mean(lab == i) * 100:.0f}%" for i in range(len(LABELS))
                             if lab.size and np.any(lab == i))
             print(f"{'DTM (' + str(len(dt)) + ' cells)':24s} {len(s) / n_ep:7.1f} {'':6s} {'':6s} {'':6s} "
                   f"{s.mean() * 100:9.1f} {s.std() * 100:7.1f} {info / info_tot * 100:6.1f} "

@@ -99,6 +99,9 @@ class EstimationContext:
     initial: InitialState
     dt_s: float
     model: Any = None  # BuildingModel (for constraint facades: polygons, reference facades)
+    # georef_fg.checkpoint.EpochCheckpoint of this run (epoch checkpoints / resume), None: none
+    # (estimators take georef_fg.checkpoint.checkpoint_of(ctx), a no-op object then)
+    checkpoint: Any = None
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import numpy as np
 from georef_fg.estimators.base import Epoch, EstimationContext, EstimationResult, ProgressCallback
 from georef_fg.estimators.graph.builder import make_result
 from georef_fg.estimators.graph.incremental import run_incremental
+from georef_fg.estimators.graph.plane_output import incremental_plane_diagnostics
 
 
 class FixedLagSmoother:
@@ -29,9 +30,11 @@ class FixedLagSmoother:
                 r.leaving.setdefault(k, r.filtered[k])
         out = [r.leaving[k] for k in range(K)]
         t, th, C = zip(*out) if K else ((), (), ())
-        diagnostics: dict = {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int), "lag_s": lag}
+        diagnostics: dict = {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int), "lag_s": lag,
+                             "n_downweighted": r.downweighted}
         if r.error is not None:
             diagnostics["error"] = str(r.error)
+        diagnostics.update(incremental_plane_diagnostics(r))      # constraint-facade planes (if any)
         complete = r.error is None and K == len(epochs)
         return make_result(self.name, r.records, list(t), list(th), list(C), r.iterations, r.runtime_s, complete,
                            diagnostics)

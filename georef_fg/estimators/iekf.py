@@ -31,6 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
+from georef_fg.checkpoint import checkpoint_of
 from georef_fg.config import EstimationConfig
 from georef_fg.conventions import FloatArray, Pose, euler_rate_jacobians, euler_to_matrix
 from georef_fg.errors import ConfigError, EstimationError
@@ -101,6 +102,7 @@ def rotation_jacobian9(theta: FloatArray) -> FloatArray:
     ])
 
 
+_ZERO3 = np.zeros(3)
 _I9N = np.repeat(np.arange(3), 3)
 _I9P = np.tile(np.arange(3), 3)
 
@@ -407,6 +409,9 @@ class _Run:
         else:
             asg = Assignment.empty()
         info["rejected"] = int(asg.n_rejected)
+        if self.kernels and not lay.n_planes and "constraint" not in asg.plane_kind:
+            self._step_fused(ep, asg, info)        # the common case: no constraint planes, one kernel call
+            return info
         fixed, plane_rows, point_plane = self._blocks(asg, ep, info)
         obs = ep.pose_obs if self.cfg.use_pose_information else None
         if self.gate_k is not None and obs is not None:
@@ -431,6 +436,42 @@ class _Run:
         if plane_rows is not None and plane_rows.n:
             info["active"] = True
         return info
+
+    def _step_fused(self, ep: Epoch, asg: Assignment, info: dict) -> None:
+        """The rest of step() in one kernel call (iekf_kernels.fixed_epoch) when neither the state nor the
+        assignment has constraint planes: pose and point innovation gates, the iterated update and the
+        posterior. The numpy code (_gate_pose, _gate, _update) is the reference: same decisions, same values
+        to rounding (tests/test_iekf_kernels.py)."""
+        obs = ep.pose_obs if self.cfg.use_pose_information else None
+        if obs is None:
+            z_t = z_th = _ZERO3
+            s_t = s_th = 1.0
+        else:
+            z_t = np.ascontiguousarray(obs.t, dtype=np.float64)
+            z_th = np.ascontiguousarray(obs.theta, dtype=np.float64)
+            s_t, s_th = float(obs.sigma_position_m), float(obs.sigma_orientation_rad)
+        x, P, J, used, iters, n_kept, n_used, pose_gated, status, idle = _k.fixed_epoch(
+            np.ascontiguousarray(asg.points_b, dtype=np.float64), np.ascontiguousarray(asg.normals, dtype=np.float64),
+            np.ascontiguousarray(asg.offsets, dtype=np.float64), np.ascontiguousarray(asg.sigma_m, dtype=np.float64),
+            np.ascontiguousarray(asg.plane_index, dtype=np.int64), asg.n_planes, self.x, self.P, obs is not None,
+            z_t, z_th, s_t, s_th, -1.0 if self.gate_k is None else float(self.gate_k), self.max_iter, self.tol)
+        info["pose_gated"] = pose_gated
+        if idle:                                   # no rows and no pose information: the prediction stands
+            return
+        if status == _k.STATUS_SINGULAR:
+            raise np.linalg.LinAlgError("Singular matrix")
+        if status == _k.STATUS_CHOLESKY:           # P^- not numerically positive definite: jitter-lifted factor
+            P = self._posterior(self.P, J, self.layout.pose)
+        self.x, self.P = x, P
+        info["iterations"] = iters
+        n = asg.n_points
+        if self.gate_k is not None and n:
+            info["gated"] = n - n_kept
+        info["n_points"] = n_kept
+        info["n_planes"] = n_used
+        ids = asg.plane_ids
+        info["plane_ids"] = frozenset(ids) if n_used == len(ids) else frozenset(map(ids.__getitem__,
+                                                                                  np.flatnonzero(used).tolist()))
 
     def _blocks(self, asg: Assignment, ep: Epoch, info: dict):
         """Split the assignment into fixed-plane rows and constraint-plane rows (initialising new planes)."""
@@ -609,6 +650,20 @@ class _Run:
                     break
                 self.x, self.P = perfect_measurement(self.layout, self.x, self.x, self.P, self.cons)
 
+    def get_state(self) -> dict:
+        """Everything a later epoch depends on (epoch checkpoints, georef_fg.checkpoint): x, P, the constraint
+        planes in the state (in layout order), their initialisation epochs, the previous epoch time."""
+        return {"x": self.x, "P": self.P, "plane_ids": list(self.layout.plane_ids),
+                "init_epoch": dict(self.init_epoch), "t_prev": self.t_prev}
+
+    def set_state(self, state: dict) -> None:
+        """Restore a get_state() result exactly (the run continues as if never interrupted)."""
+        self.layout = StateLayout(tuple(state["plane_ids"]))
+        self.x = np.array(state["x"], dtype=float)
+        self.P = np.array(state["P"], dtype=float)
+        self.init_epoch = {str(k): int(v) for k, v in state["init_epoch"].items()}
+        self.t_prev = None if state["t_prev"] is None else float(state["t_prev"])
+
     def planes(self) -> tuple[dict, dict]:
         lay = self.layout
         est = {pid: self.x[lay.plane(c)].tolist() for c, pid in enumerate(lay.plane_ids)}
@@ -645,10 +700,19 @@ class IEKF:
         pose_gated = np.zeros(K, dtype=int)
         rejected = np.zeros(K, dtype=int)
         plane_ids: list[frozenset[str]] = []
-        start = time.perf_counter()
+        ck = checkpoint_of(ctx)                  # epoch checkpoints (georef_fg.checkpoint); no-op object if none
+        start = time.perf_counter() - ck.runtime_before_s
         run = _Run(ctx, self.kernels)
+        out = {"times": times, "pos": pos, "eul": eul, "covs": covs, "iters": iters, "npts": npts, "npl": npl,
+               "active": active, "gated": gated, "pose_gated": pose_gated, "rejected": rejected,
+               "plane_ids": plane_ids}
+        k0 = ck.restore(out)                     # resumed: outputs [0, k0) and the state after epoch k0
+        if k0:
+            run.set_state(ck.state)
         lay = run.layout
         for k, ep in enumerate(epochs):
+            if k < k0:
+                continue
             try:
                 info = run.step(ep)
             except np.linalg.LinAlgError as e:
@@ -665,6 +729,8 @@ class IEKF:
             active[k], gated[k], rejected[k] = info["active"], info["gated"], info["rejected"]
             pose_gated[k] = info["pose_gated"]
             plane_ids.append(info["plane_ids"])
+            if ck.due(k + 1):
+                ck.save(k + 1, out, run.get_state())
             if progress is not None:
                 progress(1)
         runtime = time.perf_counter() - start

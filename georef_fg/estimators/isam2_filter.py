@@ -29,6 +29,8 @@ from georef_fg.estimators.base import Epoch, EstimationContext, EstimationResult
 from georef_fg.estimators.graph.batch import optimize, trajectory_result
 from georef_fg.estimators.graph.builder import make_result
 from georef_fg.estimators.graph.incremental import IncrementalRun, run_incremental
+from georef_fg.estimators.graph.plane_output import constraint_plane_diagnostics, incremental_plane_diagnostics
+from georef_fg.estimators.graph.robust_weights import count_graph
 
 log = logging.getLogger(__name__)
 
@@ -55,9 +57,11 @@ class ISAM2Filter:
                                             keep_factors=not self.full_history)
         K = len(r.filtered)
         complete = r.error is None and K == len(epochs)
-        diagnostics: dict = {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int)}
+        diagnostics: dict = {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int),
+                             "n_downweighted": r.downweighted}
         if r.error is not None:
             diagnostics["error"] = str(r.error)
+        diagnostics.update(incremental_plane_diagnostics(r))      # constraint-facade planes (if any)
         if K and self.want_smoothed:
             t0 = time.perf_counter()
             try:
@@ -77,6 +81,15 @@ class ISAM2Filter:
                 isam.update()
             est = isam.calculateBestEstimate()
             return trajectory_result("isam2-smoothed", isam.getFactorsUnsafe(), est, r.records, r.runtime_s,
-                                     complete)
+                                     complete, diagnostics=self._counts(isam.getFactorsUnsafe(), est, r))
         values = optimize(r.graph, r.values)
-        return trajectory_result("isam2-smoothed", r.graph, values, r.records, r.runtime_s, complete)
+        return trajectory_result("isam2-smoothed", r.graph, values, r.records, r.runtime_s, complete,
+                                 diagnostics=self._counts(r.graph, values, r))
+
+    @staticmethod
+    def _counts(graph, values, r: IncrementalRun) -> dict:
+        """Per-epoch diagnostics of the smoothed solution: assignment rejections, down-weighted factors."""
+        K = len(r.records)
+        return {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int),
+                "n_downweighted": count_graph(graph, values, K, r.builder.ctx.config.graph),
+                **constraint_plane_diagnostics(r.builder.planes, values)}   # planes without sigmas

@@ -13,6 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
+from georef_fg.checkpoint import checkpoint_of
 from georef_fg.conventions import FloatArray, wrap_angle
 from georef_fg.errors import EstimationError
 from georef_fg.estimators.base import (Epoch, EstimationContext, EstimationResult, PoseObservation,
@@ -64,11 +65,18 @@ class LKF:
         eul = np.empty((K, 3))
         covs = np.empty((K, 6, 6))
         used = np.zeros(K, dtype=bool)
-        start = time.perf_counter()
+        ck = checkpoint_of(ctx)                  # epoch checkpoints (georef_fg.checkpoint); no-op object if none
+        start = time.perf_counter() - ck.runtime_before_s
         x = initial_state(layout, ctx.initial)
         P = initial_covariance(layout, cfg.initial)
         t_prev = None
+        out = {"times": times, "pos": pos, "eul": eul, "covs": covs, "used": used}
+        k0 = ck.restore(out)                     # resumed: outputs [0, k0) and the state after epoch k0
+        if k0:
+            x, P, t_prev = ck.state["x"], ck.state["P"], ck.state["t_prev"]
         for k, ep in enumerate(epochs):
+            if k < k0:
+                continue
             if t_prev is not None:
                 x, P = system.predict(layout, x, P, effective_dt(t_prev, ep.time_s, ctx.dt_s))
             t_prev = ep.time_s
@@ -81,6 +89,8 @@ class LKF:
             pos[k] = x[layout.pos]
             eul[k] = x[layout.rot]
             covs[k] = P[layout.pose, layout.pose]
+            if ck.due(k + 1):
+                ck.save(k + 1, out, {"x": x, "P": P, "t_prev": t_prev})
             if progress is not None:
                 progress(1)
         runtime = time.perf_counter() - start

@@ -4,7 +4,9 @@
 it, and `georef-fg evaluate` calls it again (optionally with another reference file), so both give the same
 numbers. It reads (see georef_fg.io.results): summary.json, trajectory_<name>.csv, covariance_<name>.npy
 (full covariances for the NEES; without it the CSV's standard deviations are used as a diagonal),
-reference.csv (or the dataset's reference), truth.csv (simulation).
+reference.csv (or the dataset's reference), truth.csv (simulation). Estimated constraint-facade planes
+(summary "constraint_planes") are compared with the true facade when the results are simulated (truth.csv) and
+the dataset with its truth/true_world.ply is still at summary["config"]["dataset_path"] (evaluation.planes).
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import numpy as np
 
 from georef_fg.errors import DataError
 from georef_fg.evaluation.metrics import evaluate_estimate
+from georef_fg.evaluation.planes import FacadeTruth, evaluate_constraint_planes
 from georef_fg.evaluation.reference import Reference, Truth
 from georef_fg.io import results as rio
 
@@ -114,10 +117,13 @@ def evaluate_results_dir(results_dir: str | Path, reference: str | Path | None =
     truth = _load_truth(d, frame)
     estimators: dict[str, Any] = summary.setdefault("estimators", {})
     names = list(estimators) + [n for n in rio.list_trajectories(d) if n not in estimators]
+    facade_truth = FacadeTruth((summary.get("config") or {}).get("dataset_path") if truth is not None else None)
     for name in names:
         entry = estimators.setdefault(name, {})
         for k in METRIC_KEYS:
             entry.pop(k, None)
+        if entry.get("constraint_planes"):
+            evaluate_constraint_planes(entry["constraint_planes"], facade_truth)
         if not rio.trajectory_paths(d, name)[0].is_file():
             continue
         entry.update(evaluate_trajectory_files(d, name, frame, ref, truth))
@@ -160,6 +166,11 @@ def format_summary_table(summary: dict[str, Any]) -> str:
                      f"{_num(e.get('nees_share_95'), '.2f', 8)}")
     if vs_truth:
         lines.append("* no reference: RMSE of the body origin against the simulated truth")
+    for name, e in (summary.get("estimators") or {}).items():
+        for fid, pl in (e.get("constraint_planes") or {}).items():
+            if isinstance(pl.get("angle_deg"), (int, float)):
+                lines.append(f"constraint plane {fid} ({name}): {100 * pl['distance_m']:+.2f} cm at the true "
+                             f"facade's centre (max {100 * pl['max_distance_m']:.2f} cm), {pl['angle_deg']:.3f} deg")
     pre = summary.get("preprocess_s")
     if isinstance(pre, (int, float)):
         lines.append(f"preprocessing (read, calibrate, subsample; shared): {pre:.2f} s")

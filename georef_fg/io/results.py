@@ -6,8 +6,12 @@ Files (all written atomically: a temporary file in the same folder, then `os.rep
 - `trajectory_<name>.csv`: columns TRAJECTORY_COLUMNS (ARCHITECTURE.md's 15, first and in this order), then
   EXTRA_TRAJECTORY_COLUMNS: `degenerate_axes`, the pose axes the epoch's assigned planes leave weakly
   constrained (georef_fg.evaluation.degeneracy), e.g. `north;kappa`, empty when none or not analysed (lkf,
-  pose, truth); positions in the PROJECT CRS (metres), angles in degrees; the standard deviations are those
-  of the estimator in the local ENU axes (m, deg).
+  pose, truth); `n_rejected`, the epoch's points the assignment did not assign (outside every gate and
+  polygon, or removed by the MAD, surface, ambiguity or minimum-support tests); `n_downweighted`, observations the estimator's robust step down-weighted or removed (IEKF: points
+  and pose blocks dropped by its innovation gate; graph estimators: robust factors whose kernel acts at the
+  solution, georef_fg.estimators.graph.robust_weights) - both integers, empty for estimators without them
+  (lkf, pose, truth); positions in the PROJECT CRS (metres), angles in degrees; the standard deviations are
+  those of the estimator in the local ENU axes (m, deg). Readers accept files without the extra columns.
 - `trajectory_<name>.tum`: `t tx ty tz qx qy qz qw` (TUM format, space separated, no header), positions in the
   project CRS, quaternion of R(theta) body -> local ENU world, Hamilton convention, qw >= 0.
 - `covariance_<name>.npy`: (K, 6, 6) float64 covariances [e, n, u, omega, phi, kappa] (m, rad), local ENU;
@@ -41,9 +45,11 @@ TRAJECTORY_COLUMNS = ("time", "east", "north", "up", "omega_deg", "phi_deg", "ka
                       "sigma_kappa_deg", "n_points", "n_planes")
 #: Written after TRAJECTORY_COLUMNS; optional when reading (older files lack them).
 DEGENERATE_AXES_COLUMN = "degenerate_axes"
-EXTRA_TRAJECTORY_COLUMNS = (DEGENERATE_AXES_COLUMN,)
-#: Columns holding text, not numbers.
-TEXT_COLUMNS = frozenset({DEGENERATE_AXES_COLUMN})
+#: per-epoch robustness diagnostics (integer counts, empty when the estimator has none)
+COUNT_COLUMNS = ("n_rejected", "n_downweighted")
+EXTRA_TRAJECTORY_COLUMNS = (DEGENERATE_AXES_COLUMN,) + COUNT_COLUMNS
+#: Columns holding text (or possibly empty counts), not numbers: parsed by the readers themselves.
+TEXT_COLUMNS = frozenset({DEGENERATE_AXES_COLUMN, *COUNT_COLUMNS})
 REFERENCE_COLUMNS = ("time", "east", "north", "up")
 SUMMARY_FILE = "summary.json"
 
@@ -90,7 +96,8 @@ class TrajectoryTable:
 
     times_s (K,); xyz (K,3) PROJECT CRS m; euler_deg (K,3) (omega, phi, kappa) deg w.r.t. local ENU;
     sigmas (K,6) [e, n, u (m), omega, phi, kappa (deg)] in the local ENU axes; n_points, n_planes (K,) int;
-    degenerate_axes: K labels like "north;kappa" ("" = none), or None (not analysed: written as empty).
+    degenerate_axes: K labels like "north;kappa" ("" = none), or None (not analysed: written as empty);
+    n_rejected, n_downweighted: (K,) int counts (COUNT_COLUMNS) or None (not available: written as empty).
     """
 
     times_s: FloatArray
@@ -100,6 +107,8 @@ class TrajectoryTable:
     n_points: np.ndarray
     n_planes: np.ndarray
     degenerate_axes: tuple[str, ...] | None = None
+    n_rejected: np.ndarray | None = None
+    n_downweighted: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.times_s.shape[0])
@@ -108,9 +117,10 @@ class TrajectoryTable:
 def trajectory_table(times_s: FloatArray, xyz_project: FloatArray, euler_rad: FloatArray,
                      covariances: FloatArray | None, n_points: np.ndarray | None = None,
                      n_planes: np.ndarray | None = None,
-                     degenerate_axes: Sequence[str] | None = None) -> TrajectoryTable:
+                     degenerate_axes: Sequence[str] | None = None, n_rejected: np.ndarray | None = None,
+                     n_downweighted: np.ndarray | None = None) -> TrajectoryTable:
     """Build a TrajectoryTable from arrays (euler in rad, covariances (K,6,6) in m/rad, local ENU);
-    degenerate_axes: K labels ("" = none) or None."""
+    degenerate_axes: K labels ("" = none) or None; n_rejected, n_downweighted: (K,) counts or None."""
     K = len(times_s)
     if covariances is None:
         sig = np.zeros((K, 6))
@@ -123,7 +133,9 @@ def trajectory_table(times_s: FloatArray, xyz_project: FloatArray, euler_rad: Fl
                            np.degrees(np.asarray(euler_rad, float)), sig,
                            zeros if n_points is None else np.asarray(n_points, dtype=int),
                            zeros if n_planes is None else np.asarray(n_planes, dtype=int),
-                           None if degenerate_axes is None else tuple(str(a) for a in degenerate_axes))
+                           None if degenerate_axes is None else tuple(str(a) for a in degenerate_axes),
+                           None if n_rejected is None else np.asarray(n_rejected, dtype=int),
+                           None if n_downweighted is None else np.asarray(n_downweighted, dtype=int))
 
 
 def _check_labels(table: TrajectoryTable, path: Path) -> None:
@@ -137,6 +149,17 @@ def _check_labels(table: TrajectoryTable, path: Path) -> None:
         raise DataError(f"degenerate_axes label {bad!r} contains a CSV separator", path)
 
 
+def _check_counts(table: TrajectoryTable, path: Path) -> None:
+    for name in COUNT_COLUMNS:
+        c = getattr(table, name)
+        if c is None:
+            continue
+        if np.shape(c) != (len(table),):
+            raise DataError(f"{name}: {np.shape(c)} values for {len(table)} rows", path)
+        if np.any(np.asarray(c) < 0):
+            raise DataError(f"{name}: negative counts", path)
+
+
 def _check_finite(table: TrajectoryTable, path: Path) -> None:
     for label, arr in (("time", table.times_s), ("position", table.xyz), ("orientation", table.euler_deg),
                        ("standard deviation", table.sigmas)):
@@ -147,17 +170,20 @@ def _check_finite(table: TrajectoryTable, path: Path) -> None:
 
 def format_trajectory_csv(table: TrajectoryTable) -> str:
     """CSV text: header TRAJECTORY_COLUMNS + EXTRA_TRAJECTORY_COLUMNS; time %.6f s, coordinates %.6f m,
-    angles %.9f deg, sigmas %.6e, degenerate_axes as text (empty when none or not analysed)."""
+    angles %.9f deg, sigmas %.6e, degenerate_axes as text (empty when none or not analysed), the counts as
+    integers (empty when not available)."""
     buf = io.StringIO()
     buf.write(",".join(TRAJECTORY_COLUMNS + EXTRA_TRAJECTORY_COLUMNS) + "\n")
     labels = table.degenerate_axes or ("",) * len(table)
+    counts = [("",) * len(table) if getattr(table, c) is None else tuple(str(int(v)) for v in getattr(table, c))
+              for c in COUNT_COLUMNS]
     for k in range(len(table)):
         e, n, u = table.xyz[k]
         o, p, ka = table.euler_deg[k]
         s = table.sigmas[k]
         buf.write(f"{table.times_s[k]:.6f},{e:.6f},{n:.6f},{u:.6f},{o:.9f},{p:.9f},{ka:.9f},"
                   f"{s[0]:.6e},{s[1]:.6e},{s[2]:.6e},{s[3]:.6e},{s[4]:.6e},{s[5]:.6e},"
-                  f"{int(table.n_points[k])},{int(table.n_planes[k])},{labels[k]}\n")
+                  f"{int(table.n_points[k])},{int(table.n_planes[k])},{labels[k]},{counts[0][k]},{counts[1][k]}\n")
     return buf.getvalue()
 
 
@@ -165,6 +191,7 @@ def write_trajectory_csv(path: str | Path, table: TrajectoryTable) -> Path:
     p = Path(path)
     _check_finite(table, p)
     _check_labels(table, p)
+    _check_counts(table, p)
     return atomic_write_text(p, format_trajectory_csv(table))
 
 
@@ -199,9 +226,26 @@ def _read_csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.nda
     return out
 
 
+def _counts_column(c: dict[str, np.ndarray], name: str, path: Path) -> np.ndarray | None:
+    """An optional count column: None when absent or empty in every row, else (K,) int (a non-integer,
+    negative or partly empty column is a DataError)."""
+    if name not in c:
+        return None
+    vals = [str(v) for v in c[name]]
+    if all(v == "" for v in vals):
+        return None
+    try:
+        out = np.array([int(v) for v in vals], dtype=int)
+    except ValueError:
+        raise DataError(f"column {name}: expected integer counts (or an empty column)", path) from None
+    if np.any(out < 0):
+        raise DataError(f"column {name}: negative counts", path)
+    return out
+
+
 def read_trajectory_csv(path: str | Path) -> TrajectoryTable:
     """Read a `trajectory_<name>.csv` (any column order; the TRAJECTORY_COLUMNS must be present, the
-    `degenerate_axes` column is optional: None without it)."""
+    EXTRA_TRAJECTORY_COLUMNS are optional: None without them)."""
     p = Path(path)
     c = _read_csv_columns(p, TRAJECTORY_COLUMNS)
     return TrajectoryTable(
@@ -212,7 +256,8 @@ def read_trajectory_csv(path: str | Path) -> TrajectoryTable:
                                 c["sigma_phi_deg"], c["sigma_kappa_deg"]]),
         n_points=c["n_points"].astype(int), n_planes=c["n_planes"].astype(int),
         degenerate_axes=(tuple(str(a) for a in c[DEGENERATE_AXES_COLUMN]) if DEGENERATE_AXES_COLUMN in c
-                         else None))
+                         else None),
+        n_rejected=_counts_column(c, "n_rejected", p), n_downweighted=_counts_column(c, "n_downweighted", p))
 
 
 # ------------------------------------------------------------------------------------------------------- TUM

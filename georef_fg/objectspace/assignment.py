@@ -767,6 +767,7 @@ class AssignmentStats:
     n_dtm_planes: int = 0
     n_surface_rejected: int = 0  # points of model planes dropped by the surface test (step 5)
     n_ambiguous: int = 0         # points that passed gate and polygon of a second facade too (step 2)
+    n_occluded: int = 0          # points in front of their facade's wall (robust_gates.occluder_mask, opt-in)
 
 
 class PlaneAssigner:
@@ -843,6 +844,8 @@ class PlaneAssigner:
         n_cells = int(getattr(self.dtm, "n_cells", 0)) if self.dtm is not None else 0
         if 0 < n_cells <= _PREFILL_CELLS:        # warm-up: all cell planes now (~0.1 s), not in the first epochs
             self._cell_planes(np.arange(n_cells))
+        # kernels: the whole assign() in three kernel calls where the configuration allows (FusedAssigner)
+        self._fused = _k.FusedAssigner(self) if _k.FusedAssigner.applies(self) else None
 
     @classmethod
     def from_config(cls, model: Any, dtm: Any | None, config: Any) -> "PlaneAssigner":
@@ -1040,6 +1043,9 @@ class PlaneAssigner:
             P = P[finite]
         C = _check_cov(pose_cov)
         E = _rate_matrix(pose.theta)
+        if self._fused is not None:              # kernels: the steps below in three kernel calls
+            asg, self.last_stats = self._fused.assign(P, N, n_nonfinite, pose, C, E)
+            return asg, self.last_stats
         mats = _sigma_mats(C, E) if C is not None and not self._kernels else None
         Q = P @ pose.R.T                   # rotated lever arms R p_b
         Pw = Q + pose.t
@@ -1137,6 +1143,16 @@ class PlaneAssigner:
                 s_all[rest] = s
                 srot_all[rest] = srot
 
+        # ---- occluders in front of the walls (opt-in, georef_fg.objectspace.robust_gates step 1) ----------------
+        n_occluded = 0
+        if cfg.occluder_test and F:
+            from georef_fg.objectspace.robust_gates import occluder_mask
+
+            occ = occluder_mask(label, s_all, srot_all, Q, self._poly.normals, F, cfg.occluder_quantile,
+                                cfg.generalisation_allowance_m, cfg.mad_k, cfg.min_points_per_plane)
+            n_occluded = int(occ.sum())
+            label[occ] = -1
+
         # ---- robust test and minimum support per plane --------------------------------------------------------
         # points sorted by plane label (stable: input order within a plane); groups without further sorts
         n_mad = n_small = n_surface = 0
@@ -1176,7 +1192,7 @@ class PlaneAssigner:
             pidx = (np.cumsum(big) - 1)[grp]
         if sel.size == 0:
             stats = AssignmentStats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small,
-                                    n_surface_rejected=n_surface, n_ambiguous=n_ambiguous)
+                                    n_surface_rejected=n_surface, n_ambiguous=n_ambiguous, n_occluded=n_occluded)
             self.last_stats = stats
             return Assignment(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
                               np.zeros(0, dtype=int), (), (), n_rejected=N), stats
@@ -1203,6 +1219,6 @@ class PlaneAssigner:
                          n_rejected=int(N - sel.size))
         stats = AssignmentStats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small,
                                 n_assigned_model, int(sel.size) - n_assigned_model,
-                                int(is_model.sum()), int((~is_model).sum()), n_surface, n_ambiguous)
+                                int(is_model.sum()), int((~is_model).sum()), n_surface, n_ambiguous, n_occluded)
         self.last_stats = stats
         return asg, stats

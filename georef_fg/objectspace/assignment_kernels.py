@@ -15,8 +15,8 @@ import numpy as np
 from georef_fg._numba import njit
 
 __all__ = ["sigma_rows", "model_stage", "robust_contiguous", "grid_nearest", "ambiguous", "inside_general",
-           "surface_outliers", "group_robust", "dtm_locate", "dtm_gate",
-           "warm_up"]
+           "surface_outliers", "group_robust", "dtm_locate", "dtm_gate", "fused_front", "fused_model_dtm",
+           "fused_tail", "group_robust_slots", "FusedAssigner", "warm_up"]
 
 
 @njit
@@ -573,6 +573,449 @@ def dtm_gate(Pw: np.ndarray, Q: np.ndarray, rest: np.ndarray, cid: np.ndarray, c
         n_dtm += 1
     return n_dtm
 
+# ---------------------------------------------------------------------------------------------- fused path
+# PlaneAssigner.assign_with_stats in three kernel calls (FusedAssigner below): fused_front (rotation, world
+# points, nearest facade from the grid), open3d for the near-ties, fused_model_dtm (gate + polygon test,
+# ambiguity test, DTM cell of the rest), DTM.cell_id for points near a cell edge, fused_tail (DTM gate,
+# grouping + robust test, surface test, minimum support, the output arrays). The per-stage kernels above and
+# the numpy code in assignment.py are the references.
+
+@njit
+def _rotation(o: float, p: float, k: float, R: np.ndarray) -> None:
+    """R (3,3) <- conventions.euler_to_matrix((o, p, k)) (same arithmetic)."""
+    co, so, cp, sp, ck, sk = math.cos(o), math.sin(o), math.cos(p), math.sin(p), math.cos(k), math.sin(k)
+    R[0, 0] = ck * cp
+    R[0, 1] = ck * sp * so - sk * co
+    R[0, 2] = ck * sp * co + sk * so
+    R[1, 0] = sk * cp
+    R[1, 1] = sk * sp * so + ck * co
+    R[1, 2] = sk * sp * co - ck * so
+    R[2, 0] = -sp
+    R[2, 1] = cp * so
+    R[2, 2] = cp * co
+
+
+@njit
+def fused_front(P: np.ndarray, theta: np.ndarray, t: np.ndarray, x0: float, y0: float, inv_cell: float,
+                gx: float, gy: float, nx: float, single: np.ndarray, start: np.ndarray, cell_facades: np.ndarray,
+                normals: np.ndarray, d: np.ndarray, half_w: np.ndarray, half_c: np.ndarray, special: np.ndarray,
+                reach_m: float, buffer_m: float, max_gate_m: float, ambiguity_m: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rotated lever arms Q = P R(theta)^T (M,3), world points Pw = Q + t (M,3) for finite body points P (M,3),
+    and grid_nearest(Pw): (Q, Pw, facade_idx (M,), the points open3d must decide)."""
+    M = P.shape[0]
+    R = np.empty((3, 3))
+    _rotation(theta[0], theta[1], theta[2], R)
+    Q = np.empty((M, 3))
+    Pw = np.empty((M, 3))
+    for i in range(M):
+        p0, p1, p2 = P[i, 0], P[i, 1], P[i, 2]
+        for j in range(3):
+            q = p0 * R[j, 0] + p1 * R[j, 1] + p2 * R[j, 2]
+            Q[i, j] = q
+            Pw[i, j] = q + t[j]
+    fi, o3d, _ = grid_nearest(Pw, x0, y0, inv_cell, gx, gy, nx, single, start, cell_facades, normals, d, half_w,
+                              half_c, special, reach_m, buffer_m, max_gate_m, ambiguity_m)
+    return Q, Pw, fi, o3d
+
+
+@njit
+def fused_model_dtm(Pw: np.ndarray, Q: np.ndarray, fi: np.ndarray, normals: np.ndarray, d: np.ndarray,
+                    C: np.ndarray, E: np.ndarray, has_cov: bool, sigma_ls: float, gate_k: float, allowance: float,
+                    max_gate: float, half_w: np.ndarray, half_c: np.ndarray, convex: np.ndarray, buffer_m: float,
+                    origin: np.ndarray, u: np.ndarray, v: np.ndarray, edge_start: np.ndarray, ax: np.ndarray,
+                    ay: np.ndarray, bx: np.ndarray, by: np.ndarray, reject_ambiguous: bool, x0: float, y0: float,
+                    inv_cell: float, gx: float, gy: float, nx: float, start: np.ndarray, cell_facades: np.ndarray,
+                    same_cos: float, dtm_mode: int, Mq: np.ndarray, m0: np.ndarray, dev: float, dnx: int, dny: int,
+                    valid: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int,
+                               int]:
+    """Building-model step (model_stage, then ambiguous) and the DTM cells of the points left (dtm_locate).
+
+    dtm_mode: 0 no DTM, 1 project grid (dtm_locate with Mq, m0, dev, dnx, dny, valid), 2 other grid (every
+    point left is returned as unsure, the caller asks DTM.cell_id). Returns (label (M,) facade or -1, s_all (M,)
+    signed distances m, srot_all (M,) m, rest (R,) points without a facade, cid (R,) their cells (-1: none or
+    unsure), unsure (U,) positions into rest, n_gate, n_poly, n_ambiguous)."""
+    M = Pw.shape[0]
+    cand, s, srot, n_gate = model_stage(Pw, Q, fi, normals, d, C, E, has_cov, sigma_ls, gate_k, allowance,
+                                        max_gate, half_w, half_c, convex, buffer_m, origin, u, v, edge_start, ax,
+                                        ay, bx, by)
+    n_poly = cand.size
+    label = np.full(M, -1, dtype=np.int64)
+    s_all = np.zeros(M)
+    srot_all = np.zeros(M)
+    amb = np.zeros(n_poly, dtype=np.bool_)
+    if reject_ambiguous and n_poly:
+        pw = np.empty((n_poly, 3))
+        q = np.empty((n_poly, 3))
+        f = np.empty(n_poly, dtype=np.int64)
+        for j in range(n_poly):
+            i = cand[j]
+            for a in range(3):
+                pw[j, a] = Pw[i, a]
+                q[j, a] = Q[i, a]
+            f[j] = fi[i]
+        amb = ambiguous(pw, q, f, x0, y0, inv_cell, gx, gy, nx, start, cell_facades, normals, d, C, E, has_cov,
+                        gate_k, allowance, max_gate, same_cos, half_w, half_c, convex, origin, u, v, edge_start,
+                        ax, ay, bx, by, buffer_m)
+    n_amb = 0
+    for j in range(n_poly):
+        if amb[j]:
+            n_amb += 1
+            continue
+        i = cand[j]
+        label[i] = fi[i]
+        s_all[i] = s[j]
+        srot_all[i] = srot[j]
+    if dtm_mode == 1:
+        rest, cid, uns = dtm_locate(Pw, label, Mq, m0, dev, dnx, dny, valid)
+    elif dtm_mode == 2:
+        rest = np.flatnonzero(label < 0)
+        cid = np.full(rest.size, -1, dtype=np.int64)
+        uns = np.arange(rest.size)
+    else:
+        rest = np.zeros(0, dtype=np.int64)
+        cid = np.zeros(0, dtype=np.int64)
+        uns = np.zeros(0, dtype=np.int64)
+    return label, s_all, srot_all, rest, cid, uns, n_gate, n_poly, n_amb
+
+
+@njit
+def _sort_small(b: np.ndarray, m: int) -> None:
+    """Sort b[:m] in place (insertion sort for small m, else the library sort)."""
+    if m > 24:
+        b[:m].sort()
+        return
+    for i in range(1, m):
+        x = b[i]
+        j = i - 1
+        while j >= 0 and b[j] > x:
+            b[j + 1] = b[j]
+            j -= 1
+        b[j + 1] = x
+
+
+@njit
+def group_robust_slots(label: np.ndarray, s_all: np.ndarray, srot_all: np.ndarray, k: float, floor_m: float,
+                       mad_to_sigma: float, slot: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """group_robust (same result) without sorting the points: the distinct labels are found through `slot`
+    (an int64 array over all labels, -1 everywhere, restored before returning), sorted, and the points placed
+    into their groups in input order (a counting sort, stable); medians by sorting each group's values."""
+    M = label.size
+    n_sel = 0
+    G = 0
+    uniq = np.empty(M, dtype=np.int64)
+    cnt = np.zeros(M, dtype=np.int64)
+    for i in range(M):
+        lb = label[i]
+        if lb < 0:
+            continue
+        n_sel += 1
+        g = slot[lb]
+        if g < 0:
+            g = G
+            slot[lb] = g
+            uniq[g] = lb
+            G += 1
+        cnt[g] += 1
+    if n_sel == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), 0
+    labels = np.sort(uniq[:G])
+    first = np.empty(G, dtype=np.int64)              # first position of each (sorted) group
+    counts = np.empty(G, dtype=np.int64)
+    pos = 0
+    for r in range(G):
+        g = slot[labels[r]]
+        counts[r] = cnt[g]
+        first[r] = pos
+        pos += cnt[g]
+        slot[labels[r]] = r                          # slot now maps label -> sorted group
+    sel = np.empty(n_sel, dtype=np.int64)
+    fill = first.copy()
+    for i in range(M):
+        lb = label[i]
+        if lb < 0:
+            continue
+        r = slot[lb]
+        sel[fill[r]] = i
+        fill[r] += 1
+    for r in range(G):
+        slot[labels[r]] = -1
+    keep = np.empty(n_sel, dtype=np.bool_)
+    buf = np.empty(n_sel)
+    dev = np.empty(n_sel)
+    n_keep = 0
+    for r in range(G):
+        m = counts[r]
+        a0 = first[r]
+        for j in range(m):
+            buf[j] = s_all[sel[a0 + j]]
+        _sort_small(buf, m)
+        med = 0.5 * (buf[(m - 1) // 2] + buf[m // 2])
+        for j in range(m):
+            dv = abs(s_all[sel[a0 + j]] - med)
+            dev[a0 + j] = dv
+            buf[j] = dv
+        _sort_small(buf, m)
+        scale = mad_to_sigma * (0.5 * (buf[(m - 1) // 2] + buf[m // 2]))
+        if scale < floor_m:
+            scale = floor_m
+        for j in range(m):
+            sc = scale
+            sr = srot_all[sel[a0 + j]]
+            if sr > sc:
+                sc = sr
+            ok = dev[a0 + j] <= k * sc
+            keep[a0 + j] = ok
+            if ok:
+                n_keep += 1
+    sel2 = np.empty(n_keep, dtype=np.int64)
+    grp2 = np.empty(n_keep, dtype=np.int64)
+    j = 0
+    for r in range(G):
+        for a in range(first[r], first[r] + counts[r]):
+            if keep[a]:
+                sel2[j] = sel[a]
+                grp2[j] = r
+                j += 1
+    return sel2, grp2, labels, n_sel
+
+
+@njit
+def _attitude_sigma(C: np.ndarray, E: np.ndarray) -> float:
+    """assignment.attitude_sigma: sqrt of the largest eigenvalue of E C_theta E^T (rad)."""
+    A = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for a in range(3):
+                ea = E[i, a]
+                for b in range(3):
+                    acc += ea * C[3 + a, 3 + b] * E[j, b]
+            A[i, j] = acc
+    for i in range(3):
+        for j in range(i):
+            A[i, j] = A[j, i] = 0.5 * (A[i, j] + A[j, i])
+    lam = np.linalg.eigvalsh(A)[2]
+    return math.sqrt(lam if lam > 0.0 else 0.0)
+
+
+@njit
+def fused_tail(P: np.ndarray, Pw: np.ndarray, Q: np.ndarray, label: np.ndarray, s_all: np.ndarray,
+               srot_all: np.ndarray, rest: np.ndarray, cid: np.ndarray, has_dtm: bool, cn: np.ndarray,
+               cd: np.ndarray, C: np.ndarray, E: np.ndarray, has_cov: bool, dtm_gate_m: float, gate_k: float,
+               max_gate: float, F: int, mad_k: float, floor_m: float, mad_to_sigma: float, slot: np.ndarray,
+               surface: bool, u: np.ndarray, v: np.ndarray, tan_base: float, trend_max_m: float,
+               min_std_m: float, min_pts_model: int, min_pts_dtm: int, normals: np.ndarray, d: np.ndarray,
+               sigma_model: float, sigma_dtm: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int, int,
+                          int, int, int]:
+    """DTM gate (dtm_gate), grouping and robust test (group_robust_slots), surface test (surface_outliers with
+    tan_max = tan_base + k att_sigma), minimum support, and the assignment arrays.
+
+    Returns (points_b (K,3) of P, normals (K,3), offsets (K,), sigma_m (K,), plane_index (K,), planes (G,) the
+    plane labels (facade index, or F + DTM cell; ascending), n_dtm, n_mad, n_surface, n_small, points on model
+    planes, model planes)."""
+    n_dtm = 0
+    if has_dtm:
+        n_dtm = dtm_gate(Pw, Q, rest, cid, cn, cd, C, E, has_cov, dtm_gate_m, gate_k, max_gate, F, label, s_all,
+                         srot_all)
+    sel, grp, labels, n_sel = group_robust_slots(label, s_all, srot_all, mad_k, floor_m, mad_to_sigma, slot)
+    n_mad = n_sel - sel.size
+    n_surface = 0
+    if sel.size and surface:
+        katt = gate_k * _attitude_sigma(C, E) if has_cov else 0.0
+        K0 = sel.size
+        pw = np.empty((K0, 3))
+        ss = np.empty(K0)
+        for j in range(K0):
+            i = sel[j]
+            pw[j, 0], pw[j, 1], pw[j, 2] = Pw[i, 0], Pw[i, 1], Pw[i, 2]
+            ss[j] = s_all[i]
+        bad = surface_outliers(pw, ss, grp, labels, F, u, v, tan_base + katt, trend_max_m, katt, min_std_m)
+        n = 0
+        for j in range(K0):
+            if not bad[grp[j]]:
+                sel[n] = sel[j]
+                grp[n] = grp[j]
+                n += 1
+        n_surface = K0 - n
+        sel, grp = sel[:n], grp[:n]
+    G = labels.size
+    counts = np.zeros(G, dtype=np.int64)
+    for j in range(sel.size):
+        counts[grp[j]] += 1
+    newg = np.empty(G, dtype=np.int64)
+    n_planes = 0
+    n_model_planes = 0
+    for g in range(G):
+        if counts[g] >= (min_pts_model if labels[g] < F else min_pts_dtm):
+            newg[g] = n_planes
+            n_planes += 1
+            if labels[g] < F:
+                n_model_planes += 1
+        else:
+            newg[g] = -1
+    planes = np.empty(n_planes, dtype=np.int64)
+    for g in range(G):
+        if newg[g] >= 0:
+            planes[newg[g]] = labels[g]
+    K = 0
+    for j in range(sel.size):
+        if newg[grp[j]] >= 0:
+            K += 1
+    n_small = sel.size - K
+    pts = np.empty((K, 3))
+    nrm = np.empty((K, 3))
+    off = np.empty(K)
+    sig = np.empty(K)
+    pidx = np.empty(K, dtype=np.int64)
+    n_model = 0
+    j2 = 0
+    for j in range(sel.size):
+        r = newg[grp[j]]
+        if r < 0:
+            continue
+        i = sel[j]
+        pts[j2, 0], pts[j2, 1], pts[j2, 2] = P[i, 0], P[i, 1], P[i, 2]
+        lb = planes[r]
+        if lb < F:
+            nrm[j2, 0], nrm[j2, 1], nrm[j2, 2] = normals[lb, 0], normals[lb, 1], normals[lb, 2]
+            off[j2] = d[lb]
+            sig[j2] = sigma_model
+            n_model += 1
+        else:
+            c = lb - F
+            nrm[j2, 0], nrm[j2, 1], nrm[j2, 2] = cn[c, 0], cn[c, 1], cn[c, 2]
+            off[j2] = cd[c]
+            sig[j2] = sigma_dtm
+        pidx[j2] = r
+        j2 += 1
+    return pts, nrm, off, sig, pidx, planes, n_dtm, n_mad, n_surface, n_small, n_model, n_model_planes
+
+
+class _DtmIds(dict):
+    """plane label F + cell -> "dtm:<cell>" (the plane id of a DTM cell), made once per cell."""
+
+    def __init__(self, n_facades: int) -> None:
+        super().__init__()
+        self.F = n_facades
+
+    def __missing__(self, label: int) -> str:
+        s = self[label] = f"dtm:{label - self.F}"
+        return s
+
+
+class FusedAssigner:
+    """PlaneAssigner.assign_with_stats (kernel path) in three kernel calls, for an assigner with the facade
+    grid (nearest="grid"), and a DTM whose cell planes are all cached (or none); see `applies`.
+
+    Built from a constructed PlaneAssigner (its prepared arrays; the assigner's numpy code and its stage-wise
+    kernel path are the references, tests/test_assignment_kernels.py). `assign` returns the same Assignment
+    and AssignmentStats.
+    """
+
+    @staticmethod
+    def applies(a) -> bool:
+        """Whether the fused path covers this PlaneAssigner's configuration (else: the stage-wise path). Any
+        opt-in stage the fused kernels do not contain (robust gates: occluder test, facade consensus) keeps
+        the stage-wise path."""
+        cfg = a.cfg
+        if not (a._kernels and a._has_facades and a._grid is not None):
+            return False
+        if getattr(cfg, "occluder_test", False) or getattr(cfg, "facade_consensus", False):
+            return False
+        if a.dtm is not None:
+            n_cells = int(getattr(a.dtm, "n_cells", 0))
+            cache = a._cell_cache
+            if not (0 < n_cells and cache is not None and bool(cache[0].all())):
+                return False
+        return True
+
+    def __init__(self, a) -> None:
+        from georef_fg.objectspace import assignment as am   # the caller's module (loaded): its constants
+
+        self.a = a
+        self._stats, self._asg = am.AssignmentStats, am.Assignment
+        self._eye6 = np.eye(6)
+        cfg, noise, poly, g = a.cfg, a.noise, a._poly, a._grid
+        self._normals, self._d = poly.normals, poly.d
+        self._grid = g
+        self._front_args = (*a._grid_args(g), a._gsingle, a._gstart, a._gfac, poly.normals, poly.d, poly.half_w,
+                            poly.half_c, a._special_b, float(g.reach_m), float(g.buffer_m), float(g.max_gate_m),
+                            float(g.ambiguity_m))
+        self._model_args = (float(noise.sigma_ls_model_m), float(cfg.gate_k_sigma),
+                            float(cfg.generalisation_allowance_m), float(cfg.max_gate_m), poly.half_w, poly.half_c,
+                            a._conv_u8, float(cfg.polygon_buffer_m), *a._poly_args)
+        cg = a._cand_grid
+        self._amb_args = (bool(cfg.reject_ambiguous), *a._grid_args(cg), a._gstart, a._gfac,
+                          float(am._SAME_PLANE_COS))
+        F = len(a._facade_ids)
+        self.F = F
+        if a.dtm is None:
+            self._dtm_args = (0, np.eye(2), np.zeros(2), 0.0, 0, 0, np.zeros(0, dtype=np.bool_))
+            cn, cd = np.zeros((0, 3)), np.zeros(0)
+            n_cells = 0
+        else:
+            q = a._dtm_quads
+            if q is None:
+                self._dtm_args = (2, np.eye(2), np.zeros(2), 0.0, 0, 0, np.zeros(0, dtype=np.bool_))
+            else:
+                Mq, m0, dev, nx, ny, valid, _ = q
+                self._dtm_args = (1, np.ascontiguousarray(Mq, dtype=float), np.ascontiguousarray(m0, dtype=float),
+                                  float(dev), int(nx), int(ny), np.ascontiguousarray(valid, dtype=np.bool_))
+            _, cn, cd = a._cell_cache
+            n_cells = int(cn.shape[0])
+        self._slot = np.full(F + n_cells + 1, -1, dtype=np.int64)
+        surface = cfg.max_surface_angle_deg < 90.0
+        self._tail_args = (float(cfg.dtm_gate_m), float(cfg.gate_k_sigma), float(cfg.max_gate_m), F,
+                           float(cfg.mad_k), float(am.MAD_SCALE_FLOOR_M), float(am._MAD_TO_SIGMA), self._slot,
+                           surface,
+                           poly.u, poly.v, math.tan(math.radians(min(cfg.max_surface_angle_deg, 89.9))),
+                           2.0 * float(cfg.generalisation_allowance_m), 0.25 * float(cfg.voxel_size_m),
+                           int(cfg.min_points_per_plane), int(cfg.min_dtm_points_per_cell), poly.normals, poly.d,
+                           float(noise.sigma_ls_model_m), float(noise.sigma_ls_dtm_m))
+        self._cn, self._cd = cn, cd
+        self._fid = a._facade_ids
+        self._fkind = a._facade_kind
+        self._dtm_ids = _DtmIds(F)
+
+    def assign(self, P: np.ndarray, N: int, n_nonfinite: int, pose, C: np.ndarray | None, E: np.ndarray):
+        """(Assignment, AssignmentStats) for finite body points P (M,3) of N input points (n_nonfinite
+        dropped), the predicted pose, C the symmetrised pose covariance or None, E = _rate_matrix(theta)."""
+        a = self.a
+        P = np.ascontiguousarray(P, dtype=np.float64)
+        Q, Pw, fi, o3d = fused_front(P, np.ascontiguousarray(pose.theta, dtype=np.float64),
+                                     np.ascontiguousarray(pose.t, dtype=np.float64), *self._front_args)
+        if o3d.size:
+            fi[o3d] = self._grid._open3d_nearest(np.take(Pw, o3d, axis=0))
+        has_cov = C is not None
+        Cc = C if has_cov else self._eye6
+        label, s_all, srot_all, rest, cid, uns, n_gate, n_poly, n_amb = fused_model_dtm(
+            Pw, Q, fi, self._normals, self._d, Cc, E, has_cov, *self._model_args, *self._amb_args, *self._dtm_args)
+        if uns.size:
+            cid[uns] = np.asarray(a.dtm.cell_id(np.take(Pw[:, :2], rest[uns], axis=0)), dtype=np.int64)
+        pts, nrm, off, sig, pidx, planes, n_dtm, n_mad, n_surface, n_small, n_model, n_mpl = fused_tail(
+            P, Pw, Q, label, s_all, srot_all, rest, cid, a.dtm is not None, self._cn, self._cd, Cc, E, has_cov,
+            *self._tail_args)
+        K = pts.shape[0]
+        G = planes.shape[0]
+        if K == 0:
+            stats = self._stats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small,
+                                n_surface_rejected=n_surface, n_ambiguous=n_amb)
+            return self._asg(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
+                             np.zeros(0, dtype=int), (), (), n_rejected=N), stats
+        pl = planes.tolist()
+        ids = tuple(map(self._fid.__getitem__, pl[:n_mpl])) + tuple(map(self._dtm_ids.__getitem__, pl[n_mpl:]))
+        kinds = tuple(map(self._fkind.__getitem__, pl[:n_mpl])) + ("dtm",) * (G - n_mpl)
+        asg = self._asg(points_b=pts, normals=nrm, offsets=off, sigma_m=sig, plane_index=pidx, plane_ids=ids,
+                        plane_kind=kinds, n_rejected=int(N - K))
+        stats = self._stats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small, n_model, K - n_model, n_mpl,
+                            G - n_mpl, n_surface, n_amb)
+        return asg, stats
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel with the argument types the assigner uses (float64,
     int64 and bool arrays, C order; the grid's start/single arrays are int32)."""
@@ -603,3 +1046,17 @@ def warm_up() -> None:
               e, e, e, e, 0.2)
     surface_outliers(Q, np.zeros(2), np.zeros(2, dtype=np.int64), np.zeros(1, dtype=np.int64), 1, nrm, nrm,
                      1.0, 0.3, 0.0, 0.06)
+    # the fused path, with the argument types FusedAssigner passes
+    i64 = np.zeros(2, dtype=np.int64)
+    fr = (0.0, 0.0, 1.0, 0.0, 0.0, 1.0, np.full(1, -1, dtype=np.int32), i32, np.zeros(0, np.int64), nrm,
+          np.zeros(1), hw, hc, np.zeros(1, dtype=np.bool_), 1.0, 0.2, 1.0, 0.01)
+    Qf, Pw, fi2, _ = fused_front(Q, e, e, *fr)
+    C6 = np.eye(6)
+    label, s_all, srot_all, rest, cid, _, _, _, _ = fused_model_dtm(
+        Pw, Qf, fi2, nrm, np.zeros(1), C6, np.eye(3), True, 0.1, 3.0, 0.15, 1.0, hw, hc, conv, 0.2, Q[:1], nrm,
+        nrm, es, e, e, e, e, True, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, i32, np.zeros(0, np.int64), 0.9998, 1,
+        np.eye(2), np.zeros(2), 0.01, 3, 3, np.ones(4, dtype=np.bool_))
+    fused_tail(Q, Pw, Qf, label, s_all, srot_all, rest, cid, True, np.zeros((4, 3)), np.zeros(4), C6, np.eye(3),
+               True, 0.5, 3.0, 1.0, 1, 3.0, 0.01, 1.4826, np.full(8, -1, dtype=np.int64), True, nrm, nrm, 0.36,
+               0.3, 0.06, 5, 3, nrm, np.zeros(1), 0.2, 0.3)
+    group_robust_slots(i64, np.zeros(2), np.zeros(2), 3.0, 0.01, 1.4826, np.full(1, -1, dtype=np.int64))

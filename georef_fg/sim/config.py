@@ -162,15 +162,23 @@ def _default_scanners() -> tuple[ScannerConfig, ...]:
 
 
 class RieglPoseConfig(_Frozen):
-    """GNSS/IMU pose = truth + slowly growing systematic deviation + a jump + white noise.
+    """GNSS/IMU pose = truth + systematic deviation (growing in east and up, constant in north) + a jump + noise.
 
     Deviation per axis (e, n, u): start + (end - start) * (tau ** exponent), tau = time fraction 0..1;
     at jump_time_s the deviation jumps by jump_m (east down, north/up up: the thesis's bump).
+
+    Defaults from the thesis text (section 5.5.2; docs/decisions.md entry 13): the deviations from the laser
+    tracker "tend to increase over time and can reach up to 17 cm" "except for the northern component (which
+    corresponds approximately to the direction of driving)"; "only for the altitude component, the deviations
+    are virtually zero at the beginning" (Fig. 5.15b). North is not small but constant: in Fig. 5.17(a) "in the
+    driving direction (north direction), the IEKF provides a more accurate estimation compared to the Riegl
+    solution. The difference between the two solutions is about 10 cm for the first 8 seconds", so the Riegl
+    pose's north RMSE is at least ~10 cm from the start: a constant north deviation of 10 cm.
     """
 
     enabled: bool = True
-    deviation_start_m: Vec3 = (0.03, 0.02, 0.0)
-    deviation_end_m: Vec3 = (0.17, 0.03, 0.15)
+    deviation_start_m: Vec3 = (0.03, 0.10, 0.0)
+    deviation_end_m: Vec3 = (0.17, 0.10, 0.15)
     deviation_exponent: Vec3 = (1.0, 1.0, 1.6)
     jump_time_s: float = 8.5
     jump_m: Vec3 = (-0.015, 0.015, 0.015)
@@ -224,6 +232,10 @@ class FaultsConfig(_Frozen):
     clutter_share_of: Literal["all", "facade"] = "all"      # all measured points, or those near model walls
     clutter_offset_m: tuple[float, float] = (0.2, 1.0)      # U(a, b) distance in front of the wall (sensor side)
     clutter_near_facade_m: float = Field(0.3, gt=0)         # clutter is seeded at points this close to a model wall
+    # "objects": panels in front of the walls occlude the rays (points replaced, share of all / wall points);
+    # "scatter": points added along the wall normal (the first model; 25 cm voxels keep most of them)
+    clutter_kind: Literal["objects", "scatter"] = "objects"
+    clutter_object_size_m: tuple[float, float] = (0.6, 2.5)  # objects: panel width and height U(a, b)
     missing_building: str = ""                              # building id dropped from the model (with its parts)
     moved_facade: str = ""                                  # facade id moved in the model ...
     moved_facade_m: float = 0.0                             # ... along its outward normal by this (m)

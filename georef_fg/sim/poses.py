@@ -27,7 +27,8 @@ class PoseSeries:
 
 def riegl_pose(truth: Trajectory, cfg: RieglPoseConfig, rng: np.random.Generator) -> PoseSeries:
     """Truth + systematic deviation start + (end - start) * tau**exponent (+ jump after jump_time_s)
-    + white noise; orientation + linear drift + white noise."""
+    + white noise; orientation + linear drift + white noise. Defaults: east and up grow to ~17 cm, north is a
+    constant ~10 cm (RieglPoseConfig, thesis Fig. 5.15b/5.17a)."""
     tau = (truth.times_s - truth.times_s[0]) / max(truth.times_s[-1] - truth.times_s[0], 1e-9)
     start, end, ex = (np.asarray(v, float) for v in (cfg.deviation_start_m, cfg.deviation_end_m,
                                                      cfg.deviation_exponent))

@@ -215,7 +215,14 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     n_clutter = 0
     walls = None
     if fc.clutter_share > 0:      # seeded at the unfaulted model's walls (close to the true ones)
-        walls = building_model(world, frame, "clutter").select(("wall",))
+        walls = simfaults.clutter_source(building_model(world, frame, "clutter").select(("wall",)), fc,
+                                         rng_for(seed, "fault_clutter_objects"), scenario_path)
+        if isinstance(walls, simfaults.ClutterObjects) and walls.coverage is None:   # share of all points:
+            n_full = len(traj_full.t)                    # calibrated on pilot epochs of the whole drive
+            pilot = np.unique(np.linspace(0, n_full - 1, min(n_full, simfaults.PILOT_EPOCHS)).astype(int))
+            walls.calibrate([simfaults.epoch_rays(
+                measure_epoch(caster, scanners, traj_full.t[k], traj_full.theta[k], rng_for(seed, "scan", k)),
+                scanners, traj_full.t[k], euler_to_matrix(traj_full.theta[k])) for k in pilot], fc.clutter_share)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -229,7 +236,8 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
                 r_c = rng_for(seed, "fault_clutter", k)
                 res2 = []
                 for sc, (p, frac) in zip(scanners, res):
-                    p, frac, n = simfaults.add_clutter(p, frac, sc.R_bs, sc.t_bs, traj.t[k], R_k, walls, fc, r_c)
+                    p, frac, n = simfaults.add_clutter(p, frac, sc.R_bs, sc.t_bs, traj.t[k], R_k, walls, fc, r_c,
+                                                       sc.cfg.range_noise_m)
                     n_clutter += n
                     res2.append((p, frac))
                 res = res2
@@ -254,6 +262,8 @@ def simulate(scenario_path: str | Path, out_dir: str | Path, seed: int | None = 
     if fc.active:               # only then: datasets without faults stay byte-identical
         mask = simfaults.pose_outlier_mask(traj.times_s, fc)
         doc["metadata"]["faults"] = {**fc.model_dump(mode="json"), "clutter_points_written": int(n_clutter),
+                                     "clutter_share_written": float(n_clutter / max(int(counts.sum()), 1)),
+                                     "clutter_coverage": float(getattr(walls, "coverage", None) or 0.0),
                                      "pose_outlier_epochs": [int(i) for i in np.flatnonzero(mask)]}
     (out / DATASET_FILE).write_text(toml_dumps(doc) + "\n")
     log.info("simulated %s: %d epochs, %d points, into %s", cfg.name, K, int(counts.sum()), out)

@@ -8,6 +8,7 @@ estimators = ["lkf", "iekf", "isam2"]
 realisations = 10
 master_seed = 20201
 epochs = 500                                       # optional: shorten every run
+realise = "pose_information"                       # or "full" (see below)
 
 [variants.base]                                    # optional named variants: dotted key = value
 [variants.constraint]
@@ -22,6 +23,21 @@ Dotted keys address the scenario document (`estimation.…`, `simulation.…`); 
 scenario model has, and every variant is validated as a whole scenario before anything runs.
 Seeds: realisation r uses `SeedSequence(master_seed).spawn(realisations)[r]` (the same seeds in every
 variant: common random numbers, so variants compare on the same noise).
+
+What a realisation draws anew (`realise`):
+- `"pose_information"` (the default): the world, trajectory, scans and laser-tracker reference are
+  simulated ONCE per simulation configuration, with the scenario's own seed; realisation r re-draws only the
+  pose information (the artificial pose of Eq. 5.21/5.22 on the base's Riegl pose, or the Riegl pose's
+  white noise) and the initial pose given to the estimators, with its seed (georef_fg.sim.realisation).
+  This is the thesis's set-up -- one campaign, many artificial poses -- and costs a pose file per
+  realisation instead of a simulation (~11-15 s for the canyon).
+- `"full"`: every realisation simulates the whole scenario with its seed (world effects, scanner noise,
+  Riegl and tracker noise, initial pose: a Monte Carlo over everything the simulator draws).
+Datasets are shared by every variant with the same simulation settings: estimation overrides never
+re-simulate (the simulation uses the scenario with the simulation overrides only), and in
+"pose_information" mode overrides of the pose information alone (`simulation.poses.pose_information`,
+`.artificial.*`, `.riegl.*`, `.initial.*`) re-draw the poses on the same scans. Any other simulation override simulates
+its own base dataset.
 """
 from __future__ import annotations
 
@@ -49,6 +65,7 @@ class StudySettings(_Frozen):
     epochs: int | None = Field(None, ge=1)
     description: str = ""
     sweep_mode: Literal["product", "one_at_a_time"] = "product"
+    realise: Literal["pose_information", "full"] = "pose_information"
 
 
 class StudyFile(_Frozen):
@@ -67,7 +84,21 @@ class Variant:
 
     @property
     def simulation_overrides(self) -> dict[str, Any]:
+        """Overrides of anything but the estimation settings (what a simulation depends on)."""
         return {k: v for k, v in self.overrides.items() if not k.startswith("estimation.")}
+
+    @property
+    def world_overrides(self) -> dict[str, Any]:
+        """Simulation overrides other than the pose information's (those change the world, scans, ...)."""
+        from georef_fg.sim.realisation import is_pose_only_key
+
+        return {k: v for k, v in self.simulation_overrides.items() if not is_pose_only_key(k)}
+
+    @property
+    def pose_overrides(self) -> dict[str, Any]:
+        from georef_fg.sim.realisation import is_pose_only_key
+
+        return {k: v for k, v in self.simulation_overrides.items() if is_pose_only_key(k)}
 
 
 @dataclass(frozen=True)
@@ -175,13 +206,46 @@ def load_study(path: str | Path) -> Study:
         raise ConfigError("variant names are not unique after expanding the sweeps", p)
     study = Study(p, st, scen, raw, tuple(variants))
     for v in variants:
-        validate_scenario_doc(scenario_doc_for(study, v), f"{p} (variant {v.name})")
+        cfg = validate_scenario_doc(scenario_doc_for(study, v), f"{p} (variant {v.name})")
+        if st.realise == "pose_information" and cfg.simulation.poses.pose_information == "none":
+            raise ConfigError(f"variant {v.name}: realise = \"pose_information\" needs pose information "
+                              "(simulation.poses.pose_information is 'none'); use realise = \"full\"", p)
     return study
 
 
+def _hash(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def simulation_doc(study: Study, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The scenario document a dataset is simulated from: the study's scenario with the given (simulation)
+    overrides only, so that estimation overrides (e.g. estimation.initial, which the simulator uses for the
+    start-pose perturbation) never make a shared dataset depend on which variant simulated it first."""
+    return apply_overrides(study.scenario_doc, overrides)
+
+
+def _resolved(doc: dict[str, Any], source: str) -> dict[str, Any]:
+    return validate_scenario_doc(doc, source).model_dump(mode="json")
+
+
 def simulation_key(study: Study, variant: Variant, seed: int, epochs: int | None) -> str:
-    """Datasets are shared by variants that differ only in estimation settings: the key hashes the scenario,
-    the simulation overrides, the seed and the number of epochs."""
-    text = json.dumps({"scenario": str(study.scenario_path), "sim": variant.simulation_overrides,
-                       "seed": int(seed), "epochs": epochs}, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    """realise = "full": one dataset per (resolved simulation document, seed, epochs); variants that differ
+    only in estimation settings share it."""
+    doc = simulation_doc(study, variant.simulation_overrides)
+    return _hash({"doc": _resolved(doc, str(study.path)), "seed": int(seed), "epochs": epochs})
+
+
+def base_key(study: Study, variant: Variant, epochs: int | None) -> str:
+    """realise = "pose_information": the base dataset (world, scans, reference; the scenario's seed) of a
+    variant: the resolved scenario with its world overrides (not the pose-only or estimation ones)."""
+    doc = simulation_doc(study, variant.world_overrides)
+    return "base-" + _hash({"doc": _resolved(doc, str(study.path)), "epochs": epochs})
+
+
+def realisation_key(study: Study, variant: Variant, seed: int, epochs: int | None) -> str:
+    """realise = "pose_information": the realisation dataset: base key + the resolved pose information and
+    initial-pose settings + the realisation's seed."""
+    full = _resolved(simulation_doc(study, variant.simulation_overrides), str(study.path))
+    p = full["simulation"]["poses"]
+    return _hash({"base": base_key(study, variant, epochs), "seed": int(seed),
+                  "poses": {k: p[k] for k in ("pose_information", "artificial", "riegl", "initial")}})

@@ -83,6 +83,33 @@ def format_aggregates(aggs: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def timing_medians(timings: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per variant: n tasks and the median of every timing column (s) over its tasks."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for t in timings:
+        by.setdefault(t["variant"], []).append(t)
+    out = []
+    for v, ts in by.items():
+        cols = [k for k in ts[0] if k.endswith("_s")] + [k for t in ts for k in t
+                                                          if k.endswith("_s") and k not in ts[0]]
+        row: dict[str, Any] = {"variant": v, "n": len(ts)}
+        for c in dict.fromkeys(cols):
+            vals = [t[c] for t in ts if isinstance(t.get(c), (int, float))]
+            if vals:
+                row[c] = float(np.median(vals))
+        out.append(row)
+    return out
+
+
+def format_timings(medians: list[dict[str, Any]]) -> str:
+    """One line per variant: median seconds per task and part."""
+    lines = []
+    for m in medians:
+        parts = ", ".join(f"{k[:-2]} {v:.1f}" for k, v in m.items() if k.endswith("_s"))
+        lines.append(f"median s per task, {m['variant']} ({m['n']} run): {parts}")
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------------------------- figures
 def plot_boxes(path: Path, rows: list[dict[str, Any]], variants: list[str]) -> Path:
     """RMSE per axis (cm): one panel per axis, groups by estimator, one box per variant."""
@@ -156,7 +183,7 @@ def plot_sweep(path: Path, rows: list[dict[str, Any]], key: str) -> Path:
 
 # ------------------------------------------------------------------------------------------------ write
 def write_outputs(out: Path, study, tasks: list[dict[str, Any]], rows: list[dict[str, Any]],
-                  failed: list[str]) -> list[dict[str, Any]]:
+                  failed: list[str], timings: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     aggs = aggregate(rows)
     atomic_write_text(out / "study.csv", _csv_text(rows))
     atomic_write_text(out / "aggregates.csv", _csv_text(aggs))
@@ -164,7 +191,8 @@ def write_outputs(out: Path, study, tasks: list[dict[str, Any]], rows: list[dict
            "scenario": str(study.scenario_path),
            "variants": [{"name": v.name, "overrides": v.overrides, "swept": v.swept} for v in study.variants],
            "seeds": sorted({t["seed"] for t in tasks}), "tasks": len(tasks), "failed": failed,
-           "rows": rows, "aggregates": aggs}
+           "rows": rows, "aggregates": aggs, "timings": timings or [],
+           "timing_medians": timing_medians(timings or [])}
     atomic_write_text(out / "study.json", json.dumps(to_jsonable(doc), indent=1, allow_nan=False))
     figs = []
     if rows:

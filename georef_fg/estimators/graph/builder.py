@@ -4,9 +4,11 @@ The builder turns (epoch, assignment) into new factors and new variable values; 
 graph (iSAM2 must only ever get the new factors). Settings come from EstimationConfig:
 process noise per epoch (dt = ctx.dt_s), initial sigmas, measurement sigmas, robust kernel, constraint facades.
 
-Grouping of point residuals: with no robust kernel all model points of an epoch form one factor and all DTM
-points another (identical maths, least Python overhead); with a robust kernel one factor per (epoch, facade), so
-the kernel acts per facade (LoD-2 generalisation offsets are per facade), and one per (epoch, DTM).
+Grouping of point residuals: with no robust kernel all points of an epoch on fixed planes (model facades and DTM
+cells) form one factor (identical maths, least Python overhead); with a robust kernel one factor per (epoch,
+facade), so the kernel acts per facade (LoD-2 generalisation offsets are per facade), and one per (epoch, DTM).
+Each group is compressed to its sufficient statistics (<= 13 rows, factors.point_plane_group_factor; constraint
+facades <= 4 rows, factors.coplanarity_group_factor): the same cost, gradient and Gauss-Newton Hessian.
 """
 from __future__ import annotations
 
@@ -151,31 +153,45 @@ class GraphBuilder:
     def epoch_factors(self, k: int, epoch: Epoch, asg: Assignment, pose_guess: gtsam.Pose3
                       ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """Factors of epoch k on X(k) (points, pose information) and on (X(k), P(c)) / P(c) for constraint
-        facades; returns (factors, values of planes seen for the first time, initialised from pose_guess)."""
+        facades; returns (factors, values of planes seen for the first time, initialised from pose_guess).
+
+        Point groups are compressed to their sufficient statistics (factors.point_plane_group_factor,
+        coplanarity_group_factor: the same cost, gradient and Hessian in <= 13 / 4 rows). Without a robust kernel
+        all points on fixed planes (model facades and DTM cells) form one group; with one, each facade is a
+        group and the epoch's DTM points another (the kernel acts per group)."""
         g = gtsam.NonlinearFactorGraph()
         new = gtsam.Values()
         xk = X(k)
         if asg.n_points:
-            groups = fac.group_rows(np.asarray(asg.plane_index), asg.n_planes)
-            model_rows, dtm_rows = [], []
-            for j, (pid, kind) in enumerate(zip(asg.plane_ids, asg.plane_kind)):
-                rows = groups[j]
-                if rows.size == 0:
-                    continue
-                if self.is_constraint(pid, kind):
-                    self._constraint(g, new, xk, pid, asg, rows, pose_guess)
-                elif kind == "dtm":
-                    dtm_rows.append(rows)
-                elif self.kernel != "none":
-                    g.add(fac.point_plane_factor(xk, asg.points_b[rows], asg.normals[rows], asg.offsets[rows],
-                                                 asg.sigma_m[rows], self.kernel, self.k))
-                else:
-                    model_rows.append(rows)
-            for rows_list in (model_rows, dtm_rows):
-                if rows_list:
-                    rows = np.concatenate(rows_list)
-                    g.add(fac.point_plane_factor(xk, asg.points_b[rows], asg.normals[rows], asg.offsets[rows],
-                                                 asg.sigma_m[rows], self.kernel, self.k))
+            kinds = asg.plane_kind
+            has_constraint = "constraint" in kinds or (
+                bool(self.constraint_ids) and not self.constraint_ids.isdisjoint(asg.plane_ids))
+            pidx = np.asarray(asg.plane_index)
+            if self.kernel == "none" and not has_constraint:
+                g.add(fac.point_plane_group_factor(xk, asg.points_b, asg.normals, asg.offsets, asg.sigma_m))
+            else:
+                groups = fac.group_rows(pidx, asg.n_planes)
+                fixed_rows, dtm_rows = [], []
+                for j, (pid, kind) in enumerate(zip(asg.plane_ids, kinds)):
+                    rows = groups[j]
+                    if rows.size == 0:
+                        continue
+                    if self.is_constraint(pid, kind):
+                        self._constraint(g, new, xk, pid, asg, rows, pose_guess)
+                    elif self.kernel == "none":
+                        fixed_rows.append(rows)
+                    elif kind == "dtm":
+                        dtm_rows.append(rows)
+                    else:
+                        g.add(fac.point_plane_group_factor(xk, asg.points_b[rows], asg.normals[rows],
+                                                           asg.offsets[rows], asg.sigma_m[rows], self.kernel,
+                                                           self.k))
+                for rows_list in (fixed_rows, dtm_rows):
+                    if rows_list:
+                        rows = np.concatenate(rows_list)
+                        g.add(fac.point_plane_group_factor(xk, asg.points_b[rows], asg.normals[rows],
+                                                           asg.offsets[rows], asg.sigma_m[rows], self.kernel,
+                                                           self.k))
         po = epoch.pose_obs
         if po is not None and self.use_pose:
             s = np.array([po.sigma_position_m] * 3 + [po.sigma_orientation_rad] * 3)
@@ -188,7 +204,7 @@ class GraphBuilder:
         self._planes_in_graph.add(pid)
         kp = self.planes.key(pid)
         pb = asg.points_b[rows]
-        g.add(fac.coplanarity_factor(xk, kp, pb, asg.sigma_m[rows], self.kernel, self.k))
+        g.add(fac.coplanarity_group_factor(xk, kp, pb, asg.sigma_m[rows], self.kernel, self.k))
         if first:
             R, t = pose_guess.rotation().matrix(), pose_guess.translation()
             plane = fit_plane(pb @ R.T + t, asg.normals[rows[0]])

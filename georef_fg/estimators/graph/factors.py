@@ -178,43 +178,144 @@ def _plane_relation_error(U: FloatArray, kp: int, this, values: gtsam.Values, H)
     return e
 
 
+def _wrap1(a: float) -> float:
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+def _rate_rows(R: FloatArray, th: tuple[float, float, float]) -> FloatArray:
+    """E(theta)^-1 R (3,3) for the rotation R with Euler angles th (tangent.inverse_rate_matrix(th) @ R)."""
+    return inverse_rate_matrix(th) @ R
+
+
 def _euler_pose_prior_error(t_obs: FloatArray, theta_obs: FloatArray, key: int, this, values: gtsam.Values,
                             H) -> FloatArray:
-    T = values.atPose3(key)
-    R = T.rotation().matrix()
+    M = values.atPose3(key).matrix()
+    R = M[0:3, 0:3]
     th = euler_from_matrix(R)
     e = np.empty(6)
-    e[0:3] = T.translation() - t_obs
-    e[3:6] = _wrap(np.asarray(th) - theta_obs)
+    e[0:3] = M[0:3, 3] - t_obs
+    e[3] = _wrap1(th[0] - theta_obs[0])
+    e[4] = _wrap1(th[1] - theta_obs[1])
+    e[5] = _wrap1(th[2] - theta_obs[2])
     if H is not None:
         J = np.zeros((6, 6))
         J[0:3, 3:6] = R
-        J[3:6, 0:3] = inverse_rate_matrix(th) @ R
+        J[3:6, 0:3] = _rate_rows(R, th)
         H[0] = J
     return e
 
 
 def _constant_velocity_error(dt: float, kx0: int, kv0: int, kx1: int, kv1: int, Hv0: FloatArray, Hv1: FloatArray,
                              this, values: gtsam.Values, H) -> FloatArray:
-    T0, T1 = values.atPose3(kx0), values.atPose3(kx1)
+    M0, M1 = values.atPose3(kx0).matrix(), values.atPose3(kx1).matrix()
     v0, v1 = values.atVector(kv0), values.atVector(kv1)
-    R0, R1 = T0.rotation().matrix(), T1.rotation().matrix()
+    R0, R1 = M0[0:3, 0:3], M1[0:3, 0:3]
     th0, th1 = euler_from_matrix(R0), euler_from_matrix(R1)
     e = np.empty(12)
-    e[0:3] = T1.translation() - T0.translation() - dt * v0[0:3]
-    e[3] = th1[0] - th0[0] - dt * v0[3]
-    e[4] = th1[1] - th0[1] - dt * v0[4]
-    e[5] = th1[2] - th0[2] - dt * v0[5]
-    e[3:6] = _wrap(e[3:6])
+    e[0:3] = M1[0:3, 3] - M0[0:3, 3] - dt * v0[0:3]
+    e[3] = _wrap1(th1[0] - th0[0] - dt * v0[3])
+    e[4] = _wrap1(th1[1] - th0[1] - dt * v0[4])
+    e[5] = _wrap1(th1[2] - th0[2] - dt * v0[5])
     e[6:12] = v1 - v0
     if H is not None:
         Hx0 = np.zeros((12, 6))
         Hx0[0:3, 3:6] = -R0
-        Hx0[3:6, 0:3] = -(inverse_rate_matrix(th0) @ R0)
+        Hx0[3:6, 0:3] = -_rate_rows(R0, th0)
         Hx1 = np.zeros((12, 6))
         Hx1[0:3, 3:6] = R1
-        Hx1[3:6, 0:3] = inverse_rate_matrix(th1) @ R1
+        Hx1[3:6, 0:3] = _rate_rows(R1, th1)
         H[0], H[1], H[2], H[3] = Hx0, Hv0, Hx1, Hv1
+    return e
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# compressed point groups (sufficient statistics; see point_plane_group_factor)
+
+#: d vec(R Exp(omega)) / d omega = -blockdiag(R, R, R) @ _SKEW_E (9,3): column j of R moves by -R [e_j]x omega
+_SKEW_E = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0],
+                    [0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0],
+                    [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+
+_UNIT: dict[int, gtsam.noiseModel.Base] = {}
+
+
+def unit_noise(dim: int) -> gtsam.noiseModel.Base:
+    m = _UNIT.get(dim)
+    if m is None:
+        m = _UNIT[dim] = gtsam.noiseModel.Unit.Create(dim)
+    return m
+
+
+def point_plane_sufficient_rows(points_b: FloatArray, normals: FloatArray, offsets: FloatArray,
+                                sigma_m: FloatArray) -> FloatArray:
+    """[L | c] (r, 13), r = min(N, 13), upper triangular, with
+
+        sum_i ((n_i . (R p_i + t) - d_i) / sigma_i)^2 = |L v - c|^2 for every pose,  v = [vec(R), t] (12,)
+
+    (vec column-major: n . R p = sum_j p_j n . R e_j). Rows a_i = [p_i0 n_i, p_i1 n_i, p_i2 n_i, n_i, d_i] / sigma_i
+    are reduced by an orthogonal transformation (QR of the (N, 13) matrix), so the cost, its gradient and its
+    Gauss-Newton Hessian are those of the N rows (also rank-deficient groups: r rows, some ~0); the last column
+    carries the part of d that no pose can explain (a constant row of the residual, zero Jacobian)."""
+    pb = np.asarray(points_b, dtype=float)
+    w = 1.0 / np.asarray(sigma_m, dtype=float)
+    nw = np.asarray(normals, dtype=float) * w[:, None]
+    N = pb.shape[0]
+    A = np.empty((N, 13))
+    A[:, 0:9] = (pb[:, :, None] * nw[:, None, :]).reshape(N, 9)
+    A[:, 9:12] = nw
+    A[:, 12] = np.asarray(offsets, dtype=float) * w
+    return np.linalg.qr(A, mode="r")
+
+
+def _point_plane_group_error(L9: FloatArray, L3: FloatArray, c: FloatArray, key: int,
+                             this: gtsam.CustomFactor, values: gtsam.Values, H) -> FloatArray:
+    M = values.atPose3(key).matrix()
+    R = M[0:3, 0:3]
+    e = L9 @ M[0:3, 0:3].T.ravel() + L3 @ M[0:3, 3] - c
+    if H is not None:
+        r = c.shape[0]
+        J = np.empty((r, 6))
+        J[:, 0:3] = -((L9.reshape(r, 3, 3) @ R).reshape(r, 9) @ _SKEW_E)
+        J[:, 3:6] = L3 @ R
+        H[0] = J
+    return e
+
+
+def coplanarity_sufficient_rows(points_b: FloatArray, sigma_m: FloatArray) -> FloatArray:
+    """S (r, 4), r = min(N, 4), upper triangular, with sum_i ((n . (R p_i + t) + g) / sigma_i)^2 = |S z|^2,
+    z = [R^T n, n . t + g] (4,): e_i = [p_i, 1] . z / sigma_i, reduced by QR (see point_plane_sufficient_rows)."""
+    pb = np.asarray(points_b, dtype=float)
+    w = 1.0 / np.asarray(sigma_m, dtype=float)
+    A = np.empty((pb.shape[0], 4))
+    A[:, 0:3] = pb * w[:, None]
+    A[:, 3] = w
+    return np.linalg.qr(A, mode="r")
+
+
+def _coplanarity_group_error(S: FloatArray, kx: int, kp: int, this, values: gtsam.Values, H) -> FloatArray:
+    M = values.atPose3(kx).matrix()
+    R, t = M[0:3, 0:3], M[0:3, 3]
+    pl = values.atOrientedPlane3(kp)
+    un = pl.normal()
+    n = un.point3()
+    z = np.empty(4)
+    z[0:3] = n @ R                                     # u = R^T n
+    z[3] = n @ t + pl.distance()
+    e = S @ z
+    if H is not None:
+        u = z[0:3]
+        Dx = np.zeros((4, 6))                          # d z / d [omega, v]: du = [u]x omega, ds = u . v
+        Dx[0, 1], Dx[0, 2] = -u[2], u[1]
+        Dx[1, 0], Dx[1, 2] = u[2], -u[0]
+        Dx[2, 0], Dx[2, 1] = -u[1], u[0]
+        Dx[3, 3:6] = u
+        B = un.basis()
+        Dp = np.zeros((4, 3))                          # d z / d [delta (2), delta_distance]
+        Dp[0:3, 0:2] = R.T @ B
+        Dp[3, 0:2] = t @ B
+        Dp[3, 2] = 1.0
+        H[0] = S @ Dx
+        H[1] = S @ Dp
     return e
 
 
@@ -250,6 +351,30 @@ def coplanarity_factor(pose_key: int, plane_key: int, points_b: FloatArray, sigm
     pb = np.ascontiguousarray(points_b, dtype=float)
     noise = robust_noise(diagonal_noise(sigma_m), kernel, k, pb.shape[0])
     return gtsam.CustomFactor(noise, [pose_key, plane_key], partial(_coplanarity_error, pb, pose_key, plane_key))
+
+
+def point_plane_group_factor(key: int, points_b: FloatArray, normals: FloatArray, offsets: FloatArray,
+                             sigma_m: FloatArray, kernel: str = "none", k: float = 1.345) -> gtsam.CustomFactor:
+    """The group of :func:`point_plane_factor` (same cost, gradient, Gauss-Newton Hessian, error; the group-robust
+    kernel acts on the same whitened norm with the same threshold k sqrt(N)) in at most 13 rows instead of N:
+    e = L vec([R, t]) - c (:func:`point_plane_sufficient_rows`), pre-whitened (unit noise). Jacobian w.r.t. the
+    Pose3 tangent: d vec(R) = -blockdiag(R, R, R) [e_j]x omega, dt = R v. Not for per-residual reweighting."""
+    Lc = point_plane_sufficient_rows(points_b, normals, offsets, sigma_m)
+    r = Lc.shape[0]
+    noise = robust_noise(unit_noise(r), kernel, k, int(np.asarray(points_b).shape[0]))
+    return gtsam.CustomFactor(noise, [key], partial(_point_plane_group_error, np.ascontiguousarray(Lc[:, 0:9]),
+                                                    np.ascontiguousarray(Lc[:, 9:12]),
+                                                    np.ascontiguousarray(Lc[:, 12]), key))
+
+
+def coplanarity_group_factor(pose_key: int, plane_key: int, points_b: FloatArray, sigma_m: FloatArray,
+                             kernel: str = "none", k: float = 1.345) -> gtsam.CustomFactor:
+    """:func:`coplanarity_factor` (same cost, gradient, Gauss-Newton Hessian; robust kernel on the same norm and
+    threshold) in at most 4 rows: e = S [R^T n, n . t + g] (:func:`coplanarity_sufficient_rows`), unit noise."""
+    S = coplanarity_sufficient_rows(points_b, sigma_m)
+    noise = robust_noise(unit_noise(S.shape[0]), kernel, k, int(np.asarray(points_b).shape[0]))
+    return gtsam.CustomFactor(noise, [pose_key, plane_key],
+                              partial(_coplanarity_group_error, np.ascontiguousarray(S), pose_key, plane_key))
 
 
 def plane_relation_factor(plane_key: int, relation: str, reference_normal: FloatArray | None = None,

@@ -29,6 +29,7 @@ from georef_fg.estimators.graph.builder import (EpochRecord, GraphBuilder, descr
                                                 needs_relinearization, pose_and_cov, pose_of, record_of,
                                                 state_change)
 from georef_fg.estimators.graph.keys import V, X, key_name
+from georef_fg.estimators.graph.robust_weights import IncrementalCounter
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +93,8 @@ class IncrementalRun:
     builder: GraphBuilder | None = None
     graph: gtsam.NonlinearFactorGraph | None = None          # all factors (keep_factors=True)
     values: gtsam.Values | None = None                       # filtered X, V and the planes' first values
+    downweighted: np.ndarray | None = None                   # (K,) robust factors down-weighted at the output
+                                                             # estimate per epoch (graph.robust_weights)
 
 
 def _iterate(be: _Backend, k: int, lin: gtsam.Pose3, gcfg) -> tuple[gtsam.Pose3, int]:
@@ -119,6 +122,10 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
     b = GraphBuilder(ctx)
     be = _Backend(isam2_params(gcfg), lag_s)
     out = IncrementalRun(backend=be, builder=b)
+    dw = IncrementalCounter(gcfg)                  # n_downweighted per epoch; a no-op without robust kernels
+
+    def planes() -> gtsam.Values:
+        return (be.isam if be.fls is None else be.fls).calculateEstimate()
     if keep_factors:
         out.graph, out.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     window: deque[tuple[int, float]] = deque()
@@ -154,12 +161,16 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
                     j, _ = window.popleft()
                     if record_leaving:
                         out.leaving[j] = pose_and_cov(be.pose(X(j)), be.marginal(X(j)))
+                        dw.evaluate(j, be.pose(X(j)), planes)
                 stamps = {X(k): tk, V(k): tk}
                 for kp in b.plane_keys_in_graph():                  # plane states stay for the whole run,
                     stamps[kp] = tk                                 # as in the IEKF (also while unobserved)
             stage = "update"
             be.update(g, vals, stamps)
             est, n_upd = _iterate(be, k, pose_p, gcfg)
+            dw.add(k, ge)
+            if not record_leaving:
+                dw.evaluate(k, est, planes)
             stage = "marginal"
             t, th, C = pose_and_cov(est, be.marginal(X(k)))
             vel_prev = be.vector(V(k))
@@ -188,5 +199,7 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
     if lag_s is not None and record_leaving and out.error is None:
         for j, _ in window:                                       # the final window's estimates
             out.leaving[j] = pose_and_cov(be.pose(X(j)), be.marginal(X(j)))
+            dw.evaluate(j, be.pose(X(j)), planes)
+    out.downweighted = dw.result(len(out.records))
     out.runtime_s = time.perf_counter() - t_start
     return out

@@ -1,0 +1,263 @@
+"""Robust gates of the point -> plane assignment against clutter and model errors (issue 8), both opt-in.
+
+Frames and units as in `objectspace.assignment`: world = local ENU (m), pose covariance 6x6 [t, theta]
+(m, rad), signed distance s = n . p_w - d of a point to its plane (m).
+
+1. **Occluder test** (`AssignmentConfig.occluder_test`; `occluder_mask`, called by `PlaneAssigner` after the
+   gates and before the per-plane median/MAD test). An object the model lacks (sign, tree, person, parked bike)
+   is always between the sensor and the facade it hides: its points lie IN FRONT of the plane, seen from the
+   sensor, never behind it. Per facade the distances towards the sensor, h = s * side (side = +1 if the
+   sensor is on the normal's side of the plane: -sign(n . (p_w - t))), are a mixture of the wall (h ~ its
+   generalisation offset, +-15 cm) and occluders at h = wall + 0.2 .. 1 m. The median of a plane is inside the
+   occluders once they are half of its points (and the MAD test then keeps the occluders and drops the wall);
+   instead the wall is located from the BACK: the occluder_quantile (25 %) quantile q of h, the points with
+   h <= q + generalisation_allowance_m form the back cluster, its median m_b and robust scale
+   sc = max(1.4826 MAD_b, MAD_SCALE_FLOOR_M, sigma_rot_i) (as step 4 of the assigner); a point with
+   h > m_b + max(mad_k * sc, generalisation_allowance_m) is an occluder. Works while the wall keeps at least
+   occluder_quantile of the plane's points. Points behind are left to the median/MAD test (run afterwards).
+2. **Facade consensus** (`AssignmentConfig.facade_consensus`; `ConsensusAssigner` wraps an assigner). A
+   facade that is wrong in the model (moved, tilted) or whose points are clutter that the occluder test could
+   not tell (an object covering the whole visible part of a small wall) is internally consistent: the
+   per-plane tests cannot see it. It shows only against the other planes and the predicted pose. Per epoch,
+   iterative data snooping on whole facades: the one-epoch least-squares correction dx of the predicted pose
+   (prior: the predicted covariance C) from the assigned points, where every model facade counts as at most
+   `consensus_points` points (its point weights 1/sigma_LS^2 scaled by min(1, consensus_points / N_f)), so that
+   one large facade cannot outvote several small ones that agree (a 0.5 m moved wall with 300 points against
+   three walls of 30 points); for every model facade f its LEAVE-ONE-OUT mean residual m_f (its points'
+   mean signed distance after the correction computed without f) and
+       tau_f = generalisation_allowance_m + gate_k_sigma * sqrt(a_f P_-f a_f^T + sc_f^2 / N_f),
+   a_f the mean pose Jacobian row of its points (a_i = d s_i / d[t, theta]), P_-f the covariance of that
+   correction, sc_f the robust scale of its residuals (1.4826 MAD, floor 1 cm): its offset is more than the
+   model generalisation plus what the pose and the point scatter allow. The facade with the largest
+   |m_f| / tau_f > 1 is dropped and the rest tested again, until none exceeds; a dropped facade that the final
+   correction explains (|m_f| <= tau_f) is taken back. The DTM rows always take part. Leaving f out matters
+   when f alone constrains a direction (a transverse wall for the along-track position): the correction
+   would follow its offset, the prediction does not.
+   Stateless: every epoch is decided on its own, the same for every estimator (filters give their
+   prediction, the smoother its smoothed pose and marginal at re-assignment).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from georef_fg.conventions import FloatArray, Pose
+from georef_fg.estimators.base import Assignment
+
+log = logging.getLogger(__name__)
+
+__all__ = ["occluder_mask", "ConsensusAssigner", "ConsensusStats", "facade_consensus", "MAD_TO_SIGMA"]
+
+MAD_TO_SIGMA = 1.4826
+#: smallest robust scale (m) of the occluder and consensus tests (as assignment.MAD_SCALE_FLOOR_M)
+SCALE_FLOOR_M = 0.01
+
+
+# --------------------------------------------------------------------------------------------------------------
+# grouped order statistics (groups = contiguous runs after a sort)
+# --------------------------------------------------------------------------------------------------------------
+def _grouped_median(x: FloatArray, grp: np.ndarray, n_groups: int) -> FloatArray:
+    """(n_groups,) median of x per group (NaN where empty); grp (N,) int in [0, n_groups)."""
+    out = np.full(n_groups, np.nan)
+    if x.size == 0:
+        return out
+    o = np.lexsort((x, grp))
+    xs, gs = x[o], grp[o]
+    counts = np.bincount(gs, minlength=n_groups)
+    starts = np.cumsum(counts) - counts
+    ok = counts > 0
+    lo = starts[ok] + (counts[ok] - 1) // 2
+    hi = starts[ok] + counts[ok] // 2
+    out[ok] = 0.5 * (xs[lo] + xs[hi])
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 1. occluder test
+# --------------------------------------------------------------------------------------------------------------
+def occluder_mask(label: np.ndarray, s: FloatArray, srot: FloatArray, q: FloatArray, normals: FloatArray,
+                  n_facades: int, quantile: float, allowance_m: float, mad_k: float,
+                  min_points: int = 5) -> np.ndarray:
+    """(M,) bool: points in front of their facade's wall (module docstring, step 1).
+
+    label (M,) plane label per point (facade index < n_facades; DTM cells and -1 are never flagged), s (M,)
+    signed distances to it (m), srot (M,) orientation part of the predicted sigma (m), q (M,3) the rotated
+    lever arms R p_b (p_w - t), normals (n_facades,3) facade unit normals. Facades with fewer than min_points
+    points are left alone."""
+    M = label.size
+    out = np.zeros(M, dtype=bool)
+    sel = np.flatnonzero((label >= 0) & (label < n_facades))
+    if sel.size == 0:
+        return out
+    lab = label[sel]
+    n = normals[lab]
+    side = -np.sign(np.einsum("ij,ij->i", q[sel], n))
+    side[side == 0] = 1.0
+    h = s[sel] * side
+    # contiguous groups sorted by (facade, h)
+    o = np.lexsort((h, lab))
+    lab, h, sr, idx = lab[o], h[o], srot[sel][o], sel[o]
+    new = np.empty(lab.size, dtype=bool)
+    new[0] = True
+    np.not_equal(lab[1:], lab[:-1], out=new[1:])
+    grp = np.cumsum(new) - 1
+    G = int(grp[-1]) + 1
+    counts = np.bincount(grp, minlength=G)
+    starts = np.flatnonzero(new)
+    qh = h[starts + np.floor(quantile * (counts - 1)).astype(np.int64)]
+    back = h <= qh[grp] + allowance_m
+    gb = np.where(back, grp, G)                         # G: a dummy group for the others
+    mb = _grouped_median(h, gb, G + 1)[:G]
+    dev = np.abs(h - mb[grp])
+    mad = _grouped_median(dev, gb, G + 1)[:G]
+    scale = np.maximum(np.maximum(MAD_TO_SIGMA * mad, SCALE_FLOOR_M)[grp], sr)
+    front = h > mb[grp] + np.maximum(mad_k * scale, allowance_m)
+    front &= (counts >= min_points)[grp]
+    out[idx[front]] = True
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 2. facade consensus
+# --------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ConsensusStats:
+    """One epoch's consensus: facades and points dropped, the correction dx [t, theta] (m, rad)."""
+
+    dropped_facades: tuple[str, ...] = ()
+    n_dropped_points: int = 0
+    dx: tuple[float, ...] = (0.0,) * 6
+    offsets_m: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+def _jacobian(points_b: FloatArray, pose: Pose, normals: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(a (N,6) = d s / d[t, theta] of the signed distances, q (N,3) = R p_b)."""
+    from georef_fg.objectspace.assignment import pose_normal_jacobian
+
+    return pose_normal_jacobian(points_b, pose, normals), points_b @ pose.R.T
+
+
+def facade_consensus(asg: Assignment, pose: Pose, pose_cov: FloatArray | None, allowance_m: float,
+                     gate_k: float, consensus_points: int) -> tuple[np.ndarray, ConsensusStats]:
+    """(keep (n_planes,) bool, stats): the model facades of `asg` consistent with the consensus (module
+    docstring, step 2); DTM cells and constraint facades are always kept."""
+    P = asg.n_planes
+    keep = np.ones(P, dtype=bool)
+    kinds = np.array(asg.plane_kind) if P else np.zeros(0, dtype=str)
+    model = kinds == "model"
+    if P == 0 or not model.any() or pose_cov is None:
+        return keep, ConsensusStats()
+    C = 0.5 * (np.asarray(pose_cov, float) + np.asarray(pose_cov, float).T)
+    try:
+        Cinv = np.linalg.inv(C)
+    except np.linalg.LinAlgError:
+        Cinv = np.linalg.pinv(C)
+    if not np.all(np.isfinite(Cinv)):
+        return keep, ConsensusStats()
+    pi = np.asarray(asg.plane_index, dtype=np.int64)
+    a, q = _jacobian(asg.points_b, pose, asg.normals)
+    s = np.einsum("ij,ij->i", q + pose.t, asg.normals) - asg.offsets
+    use = ~(kinds == "constraint")[pi]                    # constraint planes: their own state, not the model's
+    N = np.bincount(pi, minlength=P).astype(float)
+    vote = np.where(model, np.minimum(1.0, consensus_points / np.maximum(N, 1.0)), 1.0)
+    w0 = np.where(use, vote[pi] / asg.sigma_m ** 2, 0.0)
+    Nm = np.maximum(N, 1.0)
+    abar = np.stack([np.bincount(pi, a[:, j], minlength=P) for j in range(6)], axis=1) / Nm[:, None]
+    # robust scale of each plane's residuals about its median (pose-independent up to rotation)
+    med = _grouped_median(s, pi, P)
+    sc = np.maximum(MAD_TO_SIGMA * _grouped_median(np.abs(s - med[pi]), pi, P), SCALE_FLOOR_M)
+    # per-plane information and gradient (unit robust weight): H_f = sum w a a^T, g_f = sum w a s
+    ia, ib = np.triu_indices(6)
+    Hf = np.zeros((P, 6, 6))
+    Hf[:, ia, ib] = np.stack([np.bincount(pi, w0 * a[:, x] * a[:, y], minlength=P) for x, y in zip(ia, ib)],
+                             axis=1)
+    Hf[:, ib, ia] = Hf[:, ia, ib]
+    gf = np.stack([np.bincount(pi, w0 * a[:, x] * s, minlength=P) for x in range(6)], axis=1)
+    sbar = np.bincount(pi, s, minlength=P) / Nm
+    base = ~model                                          # DTM cells, constraint planes: always in
+
+    def solve(active: np.ndarray, test: np.ndarray):
+        """dx with the planes `active`; for the planes `test`: the leave-one-out mean residual and tau."""
+        wgt = (active | base).astype(float)
+        H = Cinv + np.einsum("p,pij->ij", wgt, Hf)
+        g = wgt @ gf
+        Hl = H[None] - wgt[test, None, None] * Hf[test]
+        gl = g[None] - wgt[test, None] * gf[test]
+        sol = np.linalg.solve(Hl, np.concatenate([-gl[..., None], abar[test][..., None]], axis=2))
+        m_t = sbar[test] + np.einsum("pi,pi->p", abar[test], sol[..., 0])
+        var = np.einsum("pi,pi->p", abar[test], sol[..., 1])
+        tau_t = allowance_m + gate_k * np.sqrt(np.maximum(var, 0.0) + sc[test] ** 2 / Nm[test])
+        return -np.linalg.solve(H, g), m_t, tau_t
+
+    # iterative data snooping on facades: drop the facade with the largest |m| / tau while it exceeds 1
+    active = model.copy()
+    m = np.zeros(P)
+    tau = np.full(P, np.inf)
+    try:
+        for _ in range(int(model.sum())):
+            ti = np.flatnonzero(active)
+            dx, m_t, tau_t = solve(active, ti)
+            m[ti], tau[ti] = m_t, tau_t
+            if not ti.size:
+                break
+            worst = int(np.argmax(np.abs(m_t) / tau_t))
+            if abs(m_t[worst]) <= tau_t[worst]:
+                break
+            active[ti[worst]] = False
+        out = np.flatnonzero(model & ~active)
+        if out.size:                                       # re-admit what the final consensus explains
+            _, m_o, tau_o = solve(active, out)
+            back = np.abs(m_o) <= tau_o
+            active[out[back]] = True
+            m[out], tau[out] = m_o, tau_o
+            dx = solve(active, np.zeros(0, dtype=np.int64))[0]
+    except np.linalg.LinAlgError:
+        return keep, ConsensusStats()
+    bad = model & ~active
+    keep = ~bad
+    ids = tuple(asg.plane_ids[j] for j in np.flatnonzero(bad))
+    stats = ConsensusStats(ids, int(N[bad].sum()), tuple(float(v) for v in dx),
+                           {asg.plane_ids[j]: float(m[j]) for j in np.flatnonzero(bad)})
+    return keep, stats
+
+
+def select_planes(asg: Assignment, keep: np.ndarray) -> Assignment:
+    """The assignment with only the planes `keep` (n_planes,) bool; dropped points count as rejected."""
+    if keep.all():
+        return asg
+    rows = keep[asg.plane_index]
+    new_index = np.cumsum(keep) - 1
+    ids = tuple(p for p, k in zip(asg.plane_ids, keep) if k)
+    kinds = tuple(p for p, k in zip(asg.plane_kind, keep) if k)
+    return Assignment(points_b=asg.points_b[rows], normals=asg.normals[rows], offsets=asg.offsets[rows],
+                      sigma_m=asg.sigma_m[rows], plane_index=new_index[asg.plane_index[rows]].astype(np.int64),
+                      plane_ids=ids, plane_kind=kinds, n_rejected=int(asg.n_rejected + (~rows).sum()))
+
+
+class ConsensusAssigner:
+    """An Assigner that drops the facades inconsistent with the epoch's consensus (module docstring, step 2).
+
+    inner: the PlaneAssigner (any Assigner); cfg: AssignmentConfig (generalisation_allowance_m, gate_k_sigma,
+    consensus_points). `last_consensus` holds the ConsensusStats of the most recent call; every other attribute
+    is the inner assigner's."""
+
+    def __init__(self, inner: Any, cfg: Any) -> None:
+        self.inner = inner
+        self.cfg = cfg
+        self.last_consensus = ConsensusStats()
+
+    def assign(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray) -> Assignment:
+        asg = self.inner.assign(points_b, pose, pose_cov)
+        keep, st = facade_consensus(asg, pose, pose_cov, self.cfg.generalisation_allowance_m,
+                                    self.cfg.gate_k_sigma, self.cfg.consensus_points)
+        self.last_consensus = st
+        return select_planes(asg, keep)
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
