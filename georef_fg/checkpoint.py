@@ -11,9 +11,10 @@ Who checkpoints how (docs/decisions.md #14):
   completion records of georef_fg.pipeline).
 
 Files in `<out>/.checkpoints/` (every file written atomically: a temporary file, then os.replace):
-- `<name>.epochs-<a>-<b>.npz`, one chunk per checkpoint: the per-epoch outputs of epochs [a, b) (`o:<key>`),
-  the caller's extra per-epoch arrays (`x:<key>`, the pipeline's assignment inputs) and the estimator's state
-  after epoch b (`s:<key>` arrays, `j:<key>` JSON text); numpy only, no pickles. Chunks hold only the new
+- `<name>.epochs-<a>-<b>.npz`, one chunk per checkpoint: the per-epoch outputs of epochs [a, b) (`o:<key>`
+  arrays, `l:<key>` lists as UTF-8 JSON), the caller's extra per-epoch arrays (`x:<key>`, the pipeline's
+  assignment inputs) and the estimator's state after epoch b (`s:<key>` arrays, `j:<key>` UTF-8 JSON of other
+  values); numpy only, no pickles. Chunks hold only the new
   epochs, so writing checkpoints costs O(K) over a run, not O(K^2 / N).
 - `<name>.checkpoint.json`, the manifest, written after its chunk: format, estimator, fingerprint (the run
   configuration, the dataset, the epoch stream and the estimator code, see georef_fg.pipeline), epochs done /
@@ -58,6 +59,14 @@ class CheckpointRefused(Exception):
 
 
 # -------------------------------------------------------------------------------------------- encoding
+def _encode_list(items: list[Any]) -> Any:
+    """A list output: a list of sets of strings (the IEKF's plane ids per epoch) takes the fast path."""
+    if items and all(isinstance(x, (frozenset, set)) for x in items) and \
+            all(isinstance(y, str) for x in items for y in x):
+        return {"frozensets": [sorted(x) for x in items]}
+    return _encode_item(items)
+
+
 def _encode_item(v: Any) -> Any:
     if isinstance(v, (frozenset, set)):
         return {"frozenset": sorted(_encode_item(x) for x in v)}
@@ -72,6 +81,8 @@ def _encode_item(v: Any) -> Any:
 
 def _decode_item(v: Any) -> Any:
     if isinstance(v, dict):
+        if set(v) == {"frozensets"}:
+            return [frozenset(x) for x in v["frozensets"]]
         if set(v) == {"frozenset"}:
             return frozenset(_decode_item(x) for x in v["frozenset"])
         return {k: _decode_item(x) for k, x in v.items()}
@@ -80,8 +91,14 @@ def _decode_item(v: Any) -> Any:
     return v
 
 
-def _json_array(value: Any) -> np.ndarray:
-    return np.array(json.dumps(_encode_item(value), allow_nan=True))
+def _json_array(value: Any, encoded: bool = False) -> np.ndarray:
+    """JSON text as a uint8 array (a numpy str array would store 4 bytes per character)."""
+    v = value if encoded else _encode_item(value)
+    return np.frombuffer(json.dumps(v, allow_nan=True).encode("utf-8"), dtype=np.uint8)
+
+
+def _json_value(a: np.ndarray) -> Any:
+    return _decode_item(json.loads(np.asarray(a, dtype=np.uint8).tobytes().decode("utf-8")))
 
 
 def _is_array_like(v: Any) -> bool:
@@ -245,14 +262,18 @@ class EpochCheckpoint:
         if pos != done:
             raise CheckpointRefused(f"chunks cover {pos} epochs, the manifest says {done}")
         loaded: dict[str, Any] = {}
-        keys = [k for k in parts[0] if k[:2] in ("o:", "x:")]
+        keys = [k for k in parts[0] if k[:2] in ("o:", "l:", "x:")]
         for k in keys:
             if any(k not in part for part in parts):
                 raise CheckpointRefused(f"output {k[2:]!r} missing in a chunk")
-            if k.startswith("o:") and parts[0][k].dtype.kind == "U" and parts[0][k].ndim == 0:   # a list
+            if k.startswith("l:"):                                   # a list output
                 items: list[Any] = []
                 for part in parts:
-                    items.extend(_decode_item(json.loads(str(part[k]))))
+                    try:
+                        items.extend(_json_value(part[k]))
+                    except (UnicodeDecodeError, json.JSONDecodeError, TypeError) as e:
+                        raise CheckpointRefused(f"output {k[2:]!r} unreadable ({e})") from None
+                k = "o:" + k[2:]
                 loaded[k] = items
             else:
                 try:
@@ -268,7 +289,10 @@ class EpochCheckpoint:
                 a = last[k]
                 state[k[2:]] = a.item() if a.ndim == 0 else a
             elif k.startswith("j:"):
-                state[k[2:]] = _decode_item(json.loads(str(last[k])))
+                try:
+                    state[k[2:]] = _json_value(last[k])
+                except (UnicodeDecodeError, json.JSONDecodeError, TypeError) as e:
+                    raise CheckpointRefused(f"state {k[2:]!r} unreadable ({e})") from None
         self._loaded = loaded
         self._chunks = list(chunks)
         self.state = state
@@ -318,7 +342,10 @@ class EpochCheckpoint:
             raise ValueError(f"checkpoint after epoch {b}: epochs [{a}, {b}) are not a new range")
         arrays: dict[str, np.ndarray] = {}
         for key, v in outputs.items():
-            arrays["o:" + key] = _json_array(list(v[a:b])) if isinstance(v, list) else np.ascontiguousarray(v[a:b])
+            if isinstance(v, list):
+                arrays["l:" + key] = _json_array(_encode_list(list(v[a:b])), encoded=True)
+            else:
+                arrays["o:" + key] = np.ascontiguousarray(v[a:b])
         for key, v in self.extra.items():
             arrays["x:" + key] = np.ascontiguousarray(v[a:b])
         for key, v in state.items():
@@ -419,14 +446,18 @@ def epoch_digest(epochs: Any, dt_s: float, initial: Any) -> str:
     return h.hexdigest()[:16]
 
 
-def files_digest(root: str | Path | None) -> str | None:
+def files_digest(root: str | Path | None, exclude: str | Path | None = None) -> str | None:
     """Digest of the dataset folder's files by (relative path, size, modification time): a model or DTM
-    replaced under the same path invalidates checkpoints (the scans are covered by epoch_digest)."""
+    replaced under the same path invalidates checkpoints (the scans are covered by epoch_digest). Files under
+    `exclude` (a results folder inside the dataset folder) are left out."""
     if root is None or not Path(root).is_dir():
         return None
     r = Path(root)
+    skip = None if exclude is None else Path(exclude).resolve()
     h = hashlib.sha256()
     for p in sorted(r.rglob("*")):
+        if skip is not None and (p.resolve() == skip or skip in p.resolve().parents):
+            continue
         if p.is_file():
             st = p.stat()
             h.update(f"{p.relative_to(r)}|{st.st_size}|{st.st_mtime_ns}\n".encode())

@@ -809,7 +809,7 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
             return None
         if not epoch_fp:
             epoch_fp.update(run=fp, code=code_digest(), epochs=epoch_digest(epoch_list, dt, ctx.initial),
-                            dataset_files=files_digest(dataset_path))
+                            dataset_files=files_digest(dataset_path, exclude=out_dir))
         try:
             ck = open_checkpoint(ckpt_dir, name, {**epoch_fp, "estimator": name}, every, len(epoch_list),
                                  resume, extra={f"assign_{k}": v for k, v in rec.inputs.items()})

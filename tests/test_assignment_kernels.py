@@ -50,7 +50,9 @@ def test_kernels_equal_numpy_path_on_the_street(scene, use_roofs, surface):
                            max_surface_angle_deg=surface)
     ref = PlaneAssigner(model, dtm, cfg, noise, ("n1_w1",), kernels=False)
     ker = PlaneAssigner(model, dtm, cfg, noise, ("n1_w1",), kernels=True)
-    assert ker._kernels and not ref._kernels
+    stage = PlaneAssigner(model, dtm, cfg, noise, ("n1_w1",), kernels=True)
+    assert ker._kernels and not ref._kernels and ker._fused is not None and ref._fused is None
+    stage._fused = None                               # the stage-wise kernel path
     n_model = n_amb = 0
     for k, (sd_t, sd_r) in enumerate([(0.0, 0.0), (0.02, 0.05), (0.3, 0.5), (1.0, 5.0), (0.1, 1.0)]):
         truth = Pose(np.array([17.0, 3.0, 1.6]), np.array([0.01, -0.02, 0.3 + k]))
@@ -59,8 +61,10 @@ def test_kernels_equal_numpy_path_on_the_street(scene, use_roofs, surface):
         cov = None if k == 0 else np.diag([sd_t**2] * 3 + [np.radians(sd_r) ** 2] * 3)
         a, sa = ref.assign_with_stats(pb, pred, cov)
         b, sb = ker.assign_with_stats(pb, pred, cov)
+        c, sc = stage.assign_with_stats(pb, pred, cov)
         _same(a, b)
-        assert sa == sb                               # every stage count, too
+        _same(a, c)
+        assert sa == sb == sc                         # every stage count, too
         n_model += sum(kk != "dtm" for kk in a.plane_kind)
         n_amb += sa.n_ambiguous
     assert n_model > 20 and n_amb > 0                 # the comparison is not vacuous
@@ -103,6 +107,116 @@ def test_kernel_pieces_equal_their_numpy_functions(scene):
     got = ak.robust_contiguous(s, counts.astype(np.int64), 3.0, am.MAD_SCALE_FLOOR_M, am._MAD_TO_SIGMA, sr)
     np.testing.assert_array_equal(got, ref)
     assert 0 < (~ref).sum() < ref.size
+
+
+def test_group_robust_slots_equals_group_robust():
+    """The counting-sort grouping of the fused path against the sorting one, and the slot array restored."""
+    rng = np.random.default_rng(12)
+    n_labels = 5000
+    slot = np.full(n_labels, -1, dtype=np.int64)
+    for trial in range(20):
+        M = int(rng.integers(0, 900))
+        used = rng.choice(n_labels, int(rng.integers(1, 60)), replace=False)
+        label = np.where(rng.random(M) < 0.3, -1, rng.choice(used, M)).astype(np.int64)
+        s = rng.normal(size=M) * 0.05 + rng.normal(size=n_labels)[np.maximum(label, 0)]
+        s[::9] += 0.7
+        sr = np.abs(rng.normal(size=M)) * 0.01
+        ref = ak.group_robust(label, s, sr, 3.0, am.MAD_SCALE_FLOOR_M, am._MAD_TO_SIGMA)
+        got = ak.group_robust_slots(label, s, sr, 3.0, am.MAD_SCALE_FLOOR_M, am._MAD_TO_SIGMA, slot)
+        for x, y in zip(ref, got):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        assert np.all(slot == -1)
+        if M > 100:
+            assert 0 < got[0].size < got[3]            # some points kept, some rejected
+
+
+def _regular_dtm():
+    from georef_fg.objectspace.dtm import DTM
+
+    y, x = np.mgrid[0:40, 0:60].astype(float)
+    h = 0.02 * (x - 10.0) - 0.01 * (y - 15.0)
+    return DTM(-10.0, -15.0, 1.0, h)
+
+
+@pytest.mark.parametrize("dtm_kind", ["project", "regular", "none"])
+def test_fused_path_edge_cases_equal_numpy_path(scene, dtm_kind):
+    """Non-finite points, no covariance, an all-zero covariance, a pose so wrong that nothing is assigned, no
+    DTM and a regular world-grid DTM (every cell through DTM.cell_id): fused kernels == numpy path."""
+    model, dtm = scene
+    dtm = {"project": dtm, "regular": _regular_dtm(), "none": None}[dtm_kind]
+    rng = np.random.default_rng(6)
+    pw = near_facade_points(model, rng)
+    noise = MeasurementNoise(sigma_ls_model_m=0.05, sigma_ls_dtm_m=0.1)
+    cfg = AssignmentConfig(min_points_per_plane=3, min_dtm_points_per_cell=2, max_surface_angle_deg=30.0)
+    ref = PlaneAssigner(model, dtm, cfg, noise, kernels=False)
+    ker = PlaneAssigner(model, dtm, cfg, noise, kernels=True)
+    assert ker._fused is not None
+    truth = Pose(np.array([17.0, 3.0, 1.6]), np.array([0.01, -0.02, 0.3]))
+    pb = (pw - truth.t) @ truth.R
+    pb[::50] = np.nan
+    pb[3, 1] = np.inf
+    n_assigned = 0
+    for pred, cov in [(truth, None), (truth, np.zeros((6, 6))), (truth, np.diag([0.01] * 3 + [1e-4] * 3)),
+                      (Pose(truth.t + 500.0, truth.theta), np.eye(6) * 0.01)]:
+        a, sa = ref.assign_with_stats(pb, pred, cov)
+        b, sb = ker.assign_with_stats(pb, pred, cov)
+        _same(a, b)
+        assert sa == sb and sa.n_nonfinite == len(pb[::50]) + 1
+        n_assigned += a.n_points
+    assert b.n_points == 0 and n_assigned > 300
+    empty = ker.assign(np.zeros((0, 3)), truth, None)
+    assert empty.n_points == 0 and empty.n_rejected == 0
+
+
+def test_fused_path_off_for_opt_in_stages_it_does_not_contain(scene):
+    """Opt-in assignment stages that live only in the stage-wise path (robust gates) switch the fused path
+    off, and so do nearest="open3d" and kernels=False."""
+    model, dtm = scene
+    noise = MeasurementNoise()
+    assert PlaneAssigner(model, dtm, AssignmentConfig(), noise)._fused is not None
+    assert PlaneAssigner(model, dtm, AssignmentConfig(), noise, nearest="open3d")._fused is None
+    assert PlaneAssigner(model, dtm, AssignmentConfig(), noise, kernels=False)._fused is None
+    if "occluder_test" in AssignmentConfig.model_fields:
+        assert PlaneAssigner(model, dtm, AssignmentConfig(occluder_test=True), noise)._fused is None
+
+
+@pytest.mark.parametrize("flag", [k for k, f in AssignmentConfig.model_fields.items() if f.annotation is bool])
+def test_every_assignment_switch_kernels_equal_numpy_path(scene, flag):
+    """Each boolean switch of AssignmentConfig flipped from its default: the kernel assigner (fused or
+    stage-wise, whichever applies) gives the numpy path's assignment and counts. Guards the fused path
+    against a stage it does not contain."""
+    model, dtm = scene
+    rng = np.random.default_rng(7)
+    pw = near_facade_points(model, rng)
+    noise = MeasurementNoise(sigma_ls_model_m=0.05, sigma_ls_dtm_m=0.1)
+    cfg = AssignmentConfig(min_points_per_plane=3, min_dtm_points_per_cell=2, max_surface_angle_deg=30.0)
+    cfg = cfg.model_copy(update={flag: not getattr(cfg, flag)})
+    ref = PlaneAssigner(model, dtm, cfg, noise, ("n1_w1",), kernels=False)
+    ker = PlaneAssigner(model, dtm, cfg, noise, ("n1_w1",), kernels=True)
+    for k, (sd_t, sd_r) in enumerate([(0.02, 0.05), (0.3, 0.5)]):
+        truth = Pose(np.array([17.0, 3.0, 1.6]), np.array([0.01, -0.02, 0.3 + k]))
+        pred = Pose(truth.t + rng.normal(0, sd_t, 3), truth.theta + rng.normal(0, np.radians(sd_r), 3))
+        cov = np.diag([sd_t**2] * 3 + [np.radians(sd_r) ** 2] * 3)
+        a, sa = ref.assign_with_stats((pw - truth.t) @ truth.R, pred, cov)
+        b, sb = ker.assign_with_stats((pw - truth.t) @ truth.R, pred, cov)
+        _same(a, b)
+        assert sa == sb
+
+
+def test_fused_kernels_are_not_recompiled_in_assign(scene):
+    """warm_up compiles the fused kernels for the argument types FusedAssigner passes (no JIT in a timed
+    assign())."""
+    model, dtm = scene
+    ak.warm_up()
+    fns = (ak.fused_front, ak.fused_model_dtm, ak.fused_tail)
+    before = [len(f.signatures) for f in fns]
+    rng = np.random.default_rng(2)
+    pw = near_facade_points(model, rng, n=40)
+    asg = PlaneAssigner(model, dtm, AssignmentConfig(), MeasurementNoise(), kernels=True)
+    truth = Pose(np.array([17.0, 3.0, 1.6]), np.array([0.01, -0.02, 0.3]))
+    for cov in (None, np.eye(6) * 1e-3):
+        asg.assign((pw - truth.t) @ truth.R, truth, cov)
+    assert [len(f.signatures) for f in fns] == before == [1, 1, 1]
 
 
 def _canyon_epochs(n_epochs: int, seed: int):

@@ -46,14 +46,15 @@ class CrashingCheckpoint(EpochCheckpoint):
 # --------------------------------------------------------------------------------------------- file format
 def _outputs(K: int) -> dict:
     return {"v": np.full(K, np.nan), "m": np.zeros((K, 2, 2)), "flag": np.zeros(K, dtype=bool),
-            "ids": []}
+            "ids": [], "notes": []}
 
 
 def _fill(out: dict, k: int) -> None:
     out["v"][k] = 0.1 * k + 1e-17 * k          # values that JSON text would not keep exactly
     out["m"][k] = np.array([[k, 1.0 / 3.0], [np.pi, -k]])
     out["flag"][k] = k % 2 == 0
-    out["ids"].append(frozenset({f"f{k}", "dtm:3"}) if k % 3 else frozenset())
+    out["ids"].append(frozenset({f"f{k}", "dtm:3"}) if k % 3 else frozenset())   # sets of str: fast path
+    out["notes"].append({"k": k, "set": frozenset({k, -k}), "none": None})         # anything else: generic
 
 
 def _state(k: int) -> dict:
@@ -89,7 +90,7 @@ def test_save_load_round_trip_chunks_and_due(tmp_path):
         _fill(ref, k)
     assert np.array_equal(back["v"][:6], ref["v"][:6]) and np.isnan(back["v"][6:]).all()
     assert np.array_equal(back["m"][:6], ref["m"][:6]) and np.array_equal(back["flag"][:6], ref["flag"][:6])
-    assert back["ids"] == ref["ids"][:6]
+    assert back["ids"] == ref["ids"][:6] and back["notes"] == ref["notes"][:6]
     assert np.array_equal(ck2.extra["t"][:6], np.repeat(np.arange(6.0)[:, None], 3, axis=1))
     assert (ck2.extra["t"][6:] == -1).all()
     st = ck2.state

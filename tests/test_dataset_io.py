@@ -53,7 +53,8 @@ def test_round_trip_model_dtm_trajectories(canyon):
     np.testing.assert_allclose(ds.truth.t, tr.t[:EPOCHS], atol=1e-5)
     np.testing.assert_allclose(ds.truth.theta, tr.theta[:EPOCHS], atol=1e-8)
     dev = ds.pose_info.t - ds.truth.t
-    assert np.abs(dev).max() < 0.06                    # Riegl pose: a few cm at the start
+    # Riegl pose at the start: east and up a few cm, north a constant ~10 cm (RieglPoseConfig, decisions.md 13)
+    assert np.abs(dev[:, [0, 2]]).max() < 0.06 and np.abs(dev[:, 1] - 0.10).max() < 0.02
     R = euler_to_matrix(tr.theta[:EPOCHS])
     ccr = tr.t[:EPOCHS] + R @ ds.reference.lever_arm_b
     assert np.abs(ds.reference.xyz - ccr).max() < 0.006

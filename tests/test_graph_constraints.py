@@ -41,7 +41,7 @@ def test_constraint_plane_estimated_and_vertical(estimator):
     if isinstance(est, ISAM2Filter):
         run = est.run_data
         key = run.builder.planes.key("wall_n")
-        pl = plane_from_value(run.backend.fls.calculateEstimate().atOrientedPlane3(key))
+        pl = plane_from_value(run.backend.estimate().atOrientedPlane3(key))
         assert abs(pl.n[2]) < 1e-5                            # verticality (near-perfect measurement rows)
         assert np.degrees(np.arccos(min(1.0, pl.n @ np.array([0.0, 1.0, 0.0])))) < 0.2
         assert pl.d == pytest.approx(15.0, abs=0.02)

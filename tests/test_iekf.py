@@ -236,7 +236,8 @@ def test_registry_constructs_iekf():
     assert isinstance(get_estimator("iekf"), IEKF)
 
 
-def test_pose_only_iekf_equals_lkf(rng):
+@pytest.mark.parametrize("kernels", [False, True])
+def test_pose_only_iekf_equals_lkf(rng, kernels):
     dt, K = 0.01, 60
     tr = cv_truth(K, dt)
     eps = make_epochs(tr, dt, rng, planes=(), pose_sigma=(1.0, math.radians(5.0)))
@@ -245,14 +246,15 @@ def test_pose_only_iekf_equals_lkf(rng):
     for iters in (1, 10):
         cfg = EstimationConfig(iekf=IEKFConfig(max_iterations=iters))
         a = LKF().run(eps, ctx_for(cfg, EmptyAssigner(), init, dt))
-        b = IEKF().run(eps, ctx_for(cfg, EmptyAssigner(), init, dt))
+        b = IEKF(kernels=kernels).run(eps, ctx_for(cfg, EmptyAssigner(), init, dt))
         np.testing.assert_allclose(b.positions, a.positions, atol=1e-10)
         np.testing.assert_allclose(b.euler_rad, a.euler_rad, atol=1e-10)
         np.testing.assert_allclose(b.covariances, a.covariances, atol=1e-10)
         assert set(b.iterations.tolist()) == {0, 1}   # linear rows: one iteration; no rows: prediction
 
 
-def test_one_iteration_equals_covariance_form_ekf(rng):
+@pytest.mark.parametrize("kernels", [False, True])
+def test_one_iteration_equals_covariance_form_ekf(rng, kernels):
     """One IEKF iteration in information form == the EKF update K = P A^T (A P A^T + S)^-1 (Joseph form)."""
     dt = 0.1
     tr = cv_truth(2, dt)
@@ -260,7 +262,7 @@ def test_one_iteration_equals_covariance_form_ekf(rng):
     init = truth_initial(tr, (0.05, -0.03, 0.02), (0.2, -0.1, 0.3))
     cfg = EstimationConfig(iekf=IEKFConfig(max_iterations=1))
     asg = NearestPlaneAssigner()
-    run = _Run(ctx_for(cfg, asg, init, dt))
+    run = _Run(ctx_for(cfg, asg, init, dt), kernels)
     lay = run.layout
     x0, P0 = run.x.copy(), run.P.copy()
     a = asg.assign(eps[0].points_b, Pose(x0[:3], x0[3:6]), P0[:6, :6])
@@ -303,7 +305,8 @@ def test_epoch_without_points_is_a_pure_prediction(rng):
 
 # ------------------------------------------------------------------------------------------ truth recovery
 
-def test_noise_free_box_returns_the_truth():
+@pytest.mark.parametrize("kernels", [False, True])
+def test_noise_free_box_returns_the_truth(kernels):
     rng = np.random.default_rng(11)
     dt, K = 0.1, 25
     tr = cv_truth(K, dt)
@@ -312,7 +315,7 @@ def test_noise_free_box_returns_the_truth():
                            process=ProcessNoise(position_m=0.01, orientation_deg=0.05, velocity_mps=0.05,
                                                 angular_velocity_degps=0.1))
     # exact start: every epoch is the truth
-    res = IEKF().run(eps, ctx_for(cfg, NearestPlaneAssigner(), truth_initial(tr), dt))
+    res = IEKF(kernels=kernels).run(eps, ctx_for(cfg, NearestPlaneAssigner(), truth_initial(tr), dt))
     assert np.max(np.abs(res.positions - tr.t)) < 1e-6
     assert np.max(np.abs(res.euler_rad - tr.theta)) < 1e-8
     # start 10 cm / 0.3 deg off, with the courtyard's loose process noise (Table 5.2) so the prior does not
@@ -320,8 +323,8 @@ def test_noise_free_box_returns_the_truth():
     cfg = EstimationConfig(iekf=IEKFConfig(tolerance=1e-10, max_iterations=20),
                            process=ProcessNoise(position_m=0.3, orientation_deg=0.3, velocity_mps=0.5,
                                                 angular_velocity_degps=0.5))
-    res = IEKF().run(eps, ctx_for(cfg, NearestPlaneAssigner(), truth_initial(tr, (0.1, -0.08, 0.05),
-                                                                            (0.3, -0.2, 0.3)), dt))
+    res = IEKF(kernels=kernels).run(eps, ctx_for(cfg, NearestPlaneAssigner(),
+                                                 truth_initial(tr, (0.1, -0.08, 0.05), (0.3, -0.2, 0.3)), dt))
     err = np.max(np.abs(res.positions - tr.t), axis=1)
     assert err[0] > 1e-4 and np.max(err[15:]) < 1e-6 and np.all(np.diff(err[3:]) < 0)
     assert np.max(np.abs(res.euler_rad[15:] - tr.theta[15:])) < 1e-6
@@ -329,7 +332,8 @@ def test_noise_free_box_returns_the_truth():
     assert np.all(res.n_planes == 5) and np.all(res.n_points == 200)
 
 
-def test_innovation_gate_removes_outliers(rng):
+@pytest.mark.parametrize("kernels", [False, True])      # numpy reference path and fused kernel
+def test_innovation_gate_removes_outliers(rng, kernels):
     dt, K = 0.1, 12
     tr = cv_truth(K, dt)
     eps = make_epochs(tr, dt, rng, n_per_plane=30, sigma=0.01)
@@ -340,7 +344,7 @@ def test_innovation_gate_removes_outliers(rng):
         bad.append(Epoch(e.index, e.time_s, pb, e.scanner_id))
     cfg_g = EstimationConfig(iekf=IEKFConfig(innovation_gate_k=4.0))
     asg = NearestPlaneAssigner(sigma_model=0.01, sigma_dtm=0.01)
-    res = IEKF().run(bad, ctx_for(cfg_g, asg, truth_initial(tr), dt))
+    res = IEKF(kernels=kernels).run(bad, ctx_for(cfg_g, asg, truth_initial(tr), dt))
     # epoch 0: the prior (0.5 m) hides a 30 cm offset (and the outliers bias the pose for a few epochs);
     # once the pose has settled exactly the outliers (plus at most a 4-sigma tail of good points) are gated
     g = res.diagnostics["n_gated"]
@@ -503,7 +507,8 @@ def test_divergence_is_an_estimation_error(rng):
     assert e.value.epoch == 7
 
 
-def test_innovation_gate_drops_a_pose_information_outlier_per_block(rng):
+@pytest.mark.parametrize("kernels", [False, True])
+def test_innovation_gate_drops_a_pose_information_outlier_per_block(rng, kernels):
     """A +100 m position outlier in the pose information (orientation fine) is gated: the position block is
     dropped, the orientation block kept. Independent reference: the same epoch given with a position sigma so
     large that its weight is nil (1e9 m); without the gate the outlier drags the estimate by metres."""
@@ -519,9 +524,9 @@ def test_innovation_gate_drops_a_pose_information_outlier_per_block(rng):
                                      PoseObservation(z_t, e.pose_obs.theta, 1e9, so))] + eps[k_bad + 1:]
     init = truth_initial(tr, (0.03, -0.02, 0.01), (0.1, 0.1, -0.2))
     gated_cfg = EstimationConfig(iekf=IEKFConfig(innovation_gate_k=5.0))
-    g = IEKF().run(outlier, ctx_for(gated_cfg, EmptyAssigner(), init, dt))
-    r = IEKF().run(reference, ctx_for(EstimationConfig(), EmptyAssigner(), init, dt))
-    u = IEKF().run(outlier, ctx_for(EstimationConfig(), EmptyAssigner(), init, dt))
+    g = IEKF(kernels=kernels).run(outlier, ctx_for(gated_cfg, EmptyAssigner(), init, dt))
+    r = IEKF(kernels=kernels).run(reference, ctx_for(EstimationConfig(), EmptyAssigner(), init, dt))
+    u = IEKF(kernels=kernels).run(outlier, ctx_for(EstimationConfig(), EmptyAssigner(), init, dt))
     blocks = g.diagnostics["n_pose_blocks_gated"]
     assert blocks[k_bad] == 1 and blocks.sum() == 1          # only the outlier's position block (k = 5: no tail)
     np.testing.assert_allclose(g.positions, r.positions, atol=1e-9)

@@ -78,9 +78,11 @@ def _box(x0, y0, x1, y1, h, bid):
     return out
 
 
-def test_plane_assigner_occluder_test_keeps_wall_not_occluders():
+@pytest.mark.parametrize("kernels", [False, True])
+def test_plane_assigner_occluder_test_keeps_wall_not_occluders(kernels):
     """South wall y = 0 of a 20 x 10 m box seen from y = -8: 40 wall points, 60 points of an object 0.4 m in
-    front. Default: the median/MAD test keeps the object and drops the wall; occluder_test: the reverse."""
+    front. Default: the median/MAD test keeps the object and drops the wall; occluder_test: the reverse (numpy
+    reference and numba kernel paths)."""
     model = build_model(_box(0, 0, 20, 10, 10, "b"))
     rng = np.random.default_rng(3)
     wall = np.column_stack([rng.uniform(2, 18, 40), rng.normal(0, 0.005, 40), rng.uniform(1, 9, 40)])
@@ -91,7 +93,7 @@ def test_plane_assigner_occluder_test_keeps_wall_not_occluders():
     noise = MeasurementNoise()
     for test, expect_y in ((False, -0.4), (True, 0.0)):
         cfg = AssignmentConfig(use_dtm=False, occluder_test=test)
-        asg, st = PlaneAssigner(model, None, cfg, noise).assign_with_stats(pb, pose, cov)
+        asg, st = PlaneAssigner(model, None, cfg, noise, kernels=kernels).assign_with_stats(pb, pose, cov)
         y = (asg.points_b + pose.t)[:, 1]
         assert asg.plane_ids == ("b_w0",)
         assert np.allclose(y, expect_y, atol=0.03)

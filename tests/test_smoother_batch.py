@@ -72,6 +72,43 @@ def test_point_hessian_kernel_numpy_and_gtsam_agree():
         assert 0.5 * f1 == pytest.approx(factor.error(values), rel=1e-12)   # 0.5 f: the error there
 
 
+@pytest.mark.parametrize("kernels", [True, False], ids=["numba", "numpy"])
+def test_plane_moments_give_the_point_by_point_normal_equations(kernels):
+    """Per-plane moments (centred sums) reproduce the per-point normal equations; a block whose plane has two
+    normals is evaluated point by point."""
+    from georef_fg.estimators.graph.batch import PointBlocks, PoseArrays
+
+    rng = np.random.default_rng(5)
+    K, blocks = 4, []
+    for k in range(K):
+        ng, N = 6, 200
+        gi = rng.integers(0, ng, N)
+        gi[gi == 2] = 3                                       # an empty plane group
+        nrm = rng.normal(size=(ng, 3))
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        n = nrm[gi].copy()
+        if k == 2:
+            n[7] = -n[7]                                      # one plane with two normals: point by point
+        pb = rng.normal(0, 15, (N, 3)) + [40.0, 3.0, 1.0]     # far from the body origin (cancellation test)
+        d = rng.normal(0, 20, ng)[gi] + rng.normal(0, 0.02, N)
+        blocks.append((k, pb, n, d, rng.uniform(0.02, 0.3, N), gi, ng))
+    vals = gtsam.Values()
+    for k in range(K):
+        vals.insert(X(k), gtsam.Pose3(gtsam.Rot3.RzRyRx(*rng.normal(0, 0.4, 3)), rng.normal(0, 10, 3)))
+    pa = PoseArrays.of(vals, K, with_velocity=False)
+    cols = list(zip(*blocks))
+    grouped = PointBlocks(cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], cols[6], kernels=kernels)
+    plain = PointBlocks(cols[0], cols[1], cols[2], cols[3], cols[4], kernels=kernels)
+    assert grouped.per_point == [2] and grouped.moments is not None and plain.moments is None
+    out1 = (np.zeros((K, 6, 6)), np.zeros((K, 6)), np.zeros(K))
+    out2 = (np.zeros((K, 6, 6)), np.zeros((K, 6)), np.zeros(K))
+    grouped.accumulate(pa, *out1)
+    plain.accumulate(pa, *out2)
+    for a, b in zip(out1, out2):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
+    assert 0.5 * out1[2].sum() == pytest.approx(plain.factors().error(vals), rel=1e-11)
+
+
 def _filtered(scene, cfg, t0_offset=0.2):
     ctx = make_ctx(scene, cfg, t0=scene.truth_t[0] + t0_offset)
     filt = ISAM2Filter(smoothed=False)
@@ -111,6 +148,7 @@ def test_vectorised_problem_linearises_like_the_custom_factor_graph(case, monkey
     ref, v2 = build_problem(scene.epochs, ctx, r.assignments, r.values, r.builder.planes, vectorise=False)
     K = len(scene.epochs)
     assert vec.points is not None and len(vec.points) == K and not ref.blocks and len(vec.priors) == K
+    assert vec.points.moments is not None and not vec.points.per_point     # the per-plane moments path
     assert vec.points.kernels is (case != "numpy" and bk_available())
     if case == "white_acceleration":
         assert vec.motion is None
@@ -253,6 +291,8 @@ def test_filter_run_of_another_context_is_not_reused():
     full = ISAM2Filter(full_history=True, smoothed=False)
     full.run(scene.epochs, ctx)
     assert "graph" in filter_run_mismatch(full.run_data, scene.epochs, ctx)
+    sm.reuse_filter(full)
+    assert sm.run(scene.epochs, ctx).diagnostics["filter_reused"] is False
 
 
 def test_pipeline_reuses_the_isam2_pass_and_adds_its_time(tmp_path):

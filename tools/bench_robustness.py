@@ -5,21 +5,25 @@
         [--json results/bench_robustness.json]
 
 Datasets (simulated once, cached in results/.cache; same seed, world, trajectory and scans):
-  clean   scenarios/urban_canyon_artificial.toml
-  faulted scenarios/faults/urban_canyon_artificial_clutter_moved.toml (20 % of all points are clutter: objects
-          0.2-1 m in front of the walls occluding them, georef_fg/sim/faults.py; + facade UC_W00_wall0 moved by
-          0.5 m in the model)
-  burst   scenarios/faults/urban_canyon_artificial_pose_burst.toml (pose information +100 m east, 10 s .. 11 s)
+  clean          scenarios/urban_canyon_artificial.toml
+  fault          scenarios/faults/urban_canyon_artificial_clutter_moved.toml: 20 % of ALL points are clutter
+                 (objects 0.2-1 m in front of the walls that occlude them, georef_fg/sim/faults.py
+                 ClutterObjects; ~44 % of the wall area) + facade UC_W00_wall0 moved by 0.5 m in the model
+  oracle         the fault dataset with its clutter points removed (derived here, `without_clutter`): the
+                 information a perfect clutter filter would keep; its rise is what the lost wall points cost
+  fault-wall     scenarios/faults/urban_canyon_artificial_clutter_facade_moved.toml: 20 % of the WALL points are
+                 clutter (20 % of the wall area; ~12 % of all points) + the same moved facade
+  burst          scenarios/faults/urban_canyon_artificial_pose_burst.toml (pose information +100 m east, 10-11 s)
 Each dataset is run with three settings of the scenario's estimation config:
   non-robust  as in the scenario file;
   kernels     graph.robust_kernel = --kernel on the point factors (per facade group), graph.robust_pose_prior
               = true, iekf.innovation_gate_k = --gate-k;
   robust      kernels + the robust gates of the assignment (assignment.occluder_test = true,
               assignment.facade_consensus = true; georef_fg/objectspace/robust_gates.py).
-Printed per estimator and setting: 3-D RMSE (laser tracker reference) clean and faulted, rise in %, and the
-maximum 3-D position deviation of the burst run from the clean run (cm, over all epochs, so during and after
-the burst; the burst epochs must be within --epochs); the clutter share of the faulted dataset (of all points
-written). JSON with all numbers.
+Printed per estimator and setting: 3-D RMSE (laser tracker reference) of the clean run and of every faulted
+dataset with its rise over the clean run of the same setting (%), and the maximum 3-D position deviation of the
+burst run from the clean run (cm, over all epochs, so during and after the burst; the burst epochs must be
+within --epochs); the clutter shares actually written. JSON with all numbers.
 """
 from __future__ import annotations
 
@@ -35,7 +39,10 @@ sys.path.insert(0, str(REPO))
 
 SCENARIOS = {"clean": REPO / "scenarios" / "urban_canyon_artificial.toml",
              "faulted": REPO / "scenarios" / "faults" / "urban_canyon_artificial_clutter_moved.toml",
+             "faulted_facade": REPO / "scenarios" / "faults" / "urban_canyon_artificial_clutter_facade_moved.toml",
              "burst": REPO / "scenarios" / "faults" / "urban_canyon_artificial_pose_burst.toml"}
+#: faulted datasets of the table: (dataset key, column label)
+FAULTED = (("faulted", "fault"), ("oracle", "oracle"), ("faulted_facade", "fault-wall"))
 
 
 def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True):
@@ -46,6 +53,33 @@ def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True):
     if gates:
         upd["assignment"] = cfg.assignment.model_copy(update={"occluder_test": True, "facade_consensus": True})
     return cfg.model_copy(update=upd)
+
+
+def without_clutter(faulted, clean):
+    """The faulted dataset with its clutter points removed (the "oracle": what a perfect clutter filter keeps).
+
+    Clutter objects replace occluded points in place (same count and order per epoch as the clean scan of the same
+    seed, only the range differs), so a point is clutter where its range differs from the clean one by > 1 mm.
+    Returns None for another clutter model (point counts differ)."""
+    import dataclasses
+
+    import numpy as np
+
+    if ((faulted.metadata or {}).get("faults") or {}).get("clutter_kind") != "objects":
+        return None
+    inner = faulted.iter_epochs
+
+    def iter_epochs(epochs=None, **kw):
+        for a, b in zip(inner(epochs, **kw), clean.iter_epochs(epochs, **kw)):
+            if a.points_s.shape != b.points_s.shape or not np.array_equal(a.scanner_id, b.scanner_id):
+                raise ValueError(f"epoch {a.index}: the faulted and clean scans differ in points")
+            keep = np.abs(np.linalg.norm(a.points_s, axis=1) - np.linalg.norm(b.points_s, axis=1)) <= 1e-3
+            yield dataclasses.replace(a, points_s=a.points_s[keep], scanner_id=a.scanner_id[keep],
+                                      gps_time=None if a.gps_time is None else a.gps_time[keep])
+
+    out = dataclasses.replace(faulted)
+    out.iter_epochs = iter_epochs
+    return out
 
 
 def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str, out_root: Path) -> dict:
@@ -59,6 +93,7 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
     clutter: dict = {}
     runs: dict = {}
     positions: dict = {}
+    datasets = {}
     for ds_name, scen in SCENARIOS.items():
         sc = load_scenario(scen)
         settings.setdefault("non-robust", sc.estimation)
@@ -66,11 +101,16 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
         settings.setdefault("robust", robust_config(sc.estimation, gate_k, kernel))
         ds_path = simulate_cached(scen, REPO / "results" / ".cache", epochs=epochs, progress=False)
         dataset = load_dataset(ds_path, epochs=epochs)
-        faults_meta = (dataset.metadata or {}).get("faults") or {}
+        fm = (dataset.metadata or {}).get("faults") or {}
+        if fm.get("clutter_share"):
+            clutter[ds_name] = {k: fm.get(k) for k in ("clutter_kind", "clutter_share", "clutter_share_of",
+                                                        "clutter_share_written", "clutter_coverage")}
+        datasets[ds_name] = (dataset, ds_path, sc, scen)
         if ds_name == "faulted":
-            clutter = {"clutter_share_written": faults_meta.get("clutter_share_written"),
-                       "clutter_coverage": faults_meta.get("clutter_coverage"),
-                       "clutter_kind": faults_meta.get("clutter_kind")}
+            oracle = without_clutter(dataset, datasets["clean"][0])
+            if oracle is not None:
+                datasets["oracle"] = (oracle, ds_path, sc, scen)
+    for ds_name, (dataset, ds_path, sc, scen) in datasets.items():
         for st_name, cfg in settings.items():
             t0 = time.perf_counter()
             res = run(dataset, cfg, estimators, out_root / f"{ds_name}-{st_name}", epochs=epochs, progress=False,
@@ -79,7 +119,8 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
                 e = res.summary["estimators"].get(name, {})
                 runs[(ds_name, st_name, name)] = {"rmse_3d_m": (e.get("rmse_m") or {}).get("3d"),
                                                   "rmse_m": e.get("rmse_m"), "runtime_s": e.get("runtime_s"),
-                                                  "error": e.get("error")}
+                                                  "error": e.get("error"),
+                                                  "mean_assigned_points": e.get("mean_assigned_points")}
                 if name in res.results:
                     positions[(ds_name, st_name, name)] = (res.results[name].times_s,
                                                            res.results[name].positions)
@@ -88,12 +129,14 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
     table = []
     for st_name in settings:
         for name in estimators:
-            c, f = runs[("clean", st_name, name)], runs[("faulted", st_name, name)]
-            row = {"estimator": name, "setting": st_name, "rmse_clean_m": c["rmse_3d_m"],
-                   "rmse_faulted_m": f["rmse_3d_m"], "rise_percent": None, "burst_max_dev_m": None,
+            c = runs[("clean", st_name, name)]
+            row = {"estimator": name, "setting": st_name, "rmse_clean_m": c["rmse_3d_m"], "burst_max_dev_m": None,
                    "burst_max_dev_after_start_m": None}
-            if c["rmse_3d_m"] and f["rmse_3d_m"] is not None:
-                row["rise_percent"] = 100.0 * (f["rmse_3d_m"] / c["rmse_3d_m"] - 1.0)
+            for key, _ in FAULTED:
+                f = runs.get((key, st_name, name), {}).get("rmse_3d_m")
+                row[f"rmse_{key}_m"] = f
+                row[f"rise_{key}_percent"] = (100.0 * (f / c["rmse_3d_m"] - 1.0)
+                                              if c["rmse_3d_m"] and f is not None else None)
             pc, pb = positions.get(("clean", st_name, name)), positions.get(("burst", st_name, name))
             if pc is not None and pb is not None and pc[1].shape == pb[1].shape:
                 dev = np.linalg.norm(pb[1] - pc[1], axis=1)
@@ -111,24 +154,34 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
 
 def format_table(result: dict) -> str:
     def f(v, fmt):
-        return format(v, fmt) if isinstance(v, (int, float)) else "-"
+        return format(v, fmt) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"
 
-    head = (f"{'estimator':<12}{'setting':<12}{'RMSE clean cm':>14}{'RMSE fault cm':>14}{'rise %':>9}"
-            f"{'burst max dev cm':>18}")
-    cl = result.get("clutter") or {}
-    share = cl.get("clutter_share_written")
-    lines = [f"urban canyon (artificial pose), epochs {result['epochs'] or 'all'}; faulted = "
-             f"{Path(result['scenarios']['faulted']).name} (clutter {cl.get('clutter_kind')}: "
-             f"{'-' if share is None else format(100 * share, '.1f')} % of all points); burst = "
-             f"{result['burst']['pose_outlier_m']} m for "
-             f"{result['burst']['pose_outlier_duration_s']} s at {result['burst']['pose_outlier_start_s']} s",
-             head, "-" * len(head)]
+    def cm(v):
+        return f(None if v is None else 100 * v, ".2f")
+
+    head = f"{'estimator':<10}{'setting':<12}{'clean cm':>9}"
+    for _, label in FAULTED:
+        head += f"{label + ' cm':>14}{'rise %':>9}"
+    head += f"{'burst max dev cm':>18}"
+    lines = [f"urban canyon (artificial pose), epochs {result['epochs'] or 'all'}; burst = "
+             f"{result['burst']['pose_outlier_m']} m for {result['burst']['pose_outlier_duration_s']} s at "
+             f"{result['burst']['pose_outlier_start_s']} s"]
+    names = {"faulted": "fault", "faulted_facade": "fault-wall"}
+    for key, cl in (result.get("clutter") or {}).items():
+        share = cl.get("clutter_share_written")
+        lines.append(f"  {names.get(key, key)}: {Path(result['scenarios'][key]).name}, clutter "
+                     f"{cl.get('clutter_kind')} {cl.get('clutter_share')} of {cl.get('clutter_share_of')} -> "
+                     f"{'-' if share is None else format(100 * share, '.1f')} % of all points written, "
+                     f"wall coverage {f(cl.get('clutter_coverage'), '.3f')}; + facade UC_W00_wall0 moved 0.5 m")
+    lines.append("  oracle: the fault dataset with its clutter points removed (the information a perfect clutter "
+                 "filter keeps)")
+    lines += [head, "-" * len(head)]
     for r in result["table"]:
-        lines.append(f"{r['estimator']:<12}{r['setting']:<12}"
-                     f"{f(r['rmse_clean_m'] and 100 * r['rmse_clean_m'], '.2f'):>14}"
-                     f"{f(r['rmse_faulted_m'] and 100 * r['rmse_faulted_m'], '.2f'):>14}"
-                     f"{f(r['rise_percent'], '+.1f'):>9}"
-                     f"{f(r['burst_max_dev_m'] is not None and 100 * r['burst_max_dev_m'], '.2f'):>18}")
+        line = f"{r['estimator']:<10}{r['setting']:<12}{cm(r['rmse_clean_m']):>9}"
+        for key, _ in FAULTED:
+            line += f"{cm(r.get(f'rmse_{key}_m')):>14}{f(r.get(f'rise_{key}_percent'), '+.1f'):>9}"
+        line += f"{cm(r['burst_max_dev_m']):>18}"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -138,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--estimators", default="smoother,iekf,isam2")
     ap.add_argument("--gate-k", type=float, default=3.0, help="IEKF innovation gate (robust setting)")
     ap.add_argument("--kernel", default="huber", choices=("huber", "cauchy"))
-    ap.add_argument("--faulted", type=Path, default=None, help="another faulted scenario (default: the one above)")
+    ap.add_argument("--faulted", type=Path, default=None, help="another scenario for 'fault' (default: above)")
     ap.add_argument("--json", type=Path, default=REPO / "results" / "bench_robustness.json")
     ap.add_argument("--out", type=Path, default=None, help="results directories (default: a temporary folder)")
     a = ap.parse_args(argv)

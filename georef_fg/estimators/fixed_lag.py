@@ -1,4 +1,8 @@
-"""The fixed-lag smoother (registry name ``fixed-lag``): gtsam.IncrementalFixedLagSmoother, lag graph.fixed_lag_s.
+"""The fixed-lag smoother (registry name ``fixed-lag``): iSAM2 fixed-lag smoothing, lag graph.fixed_lag_s.
+
+Backend (graph.incremental): "lag", gtsam.ISAM2 with the variables older than the lag marginalised
+(marginalizeLeaves) and a chronological elimination ordering; "ifls", gtsam.IncrementalFixedLagSmoother (same
+graph and marginalisation, kept as the reference; its ordering makes an update cost ~ the window length).
 
 The same epoch loop as the iSAM2 filter (georef_fg.estimators.graph.incremental), with variables older than the
 lag marginalised. Output per epoch: its pose and marginal just before it leaves the lag window (it has then
@@ -20,10 +24,13 @@ from georef_fg.estimators.graph.plane_output import incremental_plane_diagnostic
 class FixedLagSmoother:
     name = "fixed-lag"
 
+    def __init__(self, backend: str = "lag") -> None:
+        self.backend = backend       # graph.incremental: "lag" (plain gtsam.ISAM2) or "ifls" (the reference)
+
     def run(self, epochs: Sequence[Epoch], ctx: EstimationContext,
             progress: ProgressCallback | None = None) -> EstimationResult:
         lag = float(ctx.config.graph.fixed_lag_s)
-        r = run_incremental(epochs, ctx, lag, self.name, progress, record_leaving=True)
+        r = run_incremental(epochs, ctx, lag, self.name, progress, record_leaving=True, backend=self.backend)
         K = len(r.records)
         if r.error is not None:                       # epochs still in the window: their filtered estimate
             for k in range(K):

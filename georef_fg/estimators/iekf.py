@@ -56,6 +56,9 @@ _PROJ_TOL = 1e-13
 #: Default of IEKF(kernels=None): accumulate the fixed-plane normal equations with the numba kernel
 #: (iekf_kernels) when numba is importable; False selects the numpy reference path (E^T E).
 USE_KERNELS = True
+#: With kernels: an epoch whose state and assignment have no constraint planes is updated by one kernel call
+#: (iekf_kernels.fixed_epoch: gates, iterations, posterior); False keeps the per-iteration kernel (benchmarks).
+FUSED_STEP = True
 
 
 # ------------------------------------------------------------------------------------------ measurement rows
@@ -364,6 +367,7 @@ class _Run:
         cfg: EstimationConfig = ctx.config
         self.ctx, self.cfg = ctx, cfg
         self.kernels = use_kernels(USE_KERNELS if kernels is None else kernels)
+        self.fused = self.kernels and FUSED_STEP
         self.layout = StateLayout()
         self.system = SystemModel(cfg.process, ctx.dt_s)
         self.x = initial_state(self.layout, ctx.initial)
@@ -409,7 +413,7 @@ class _Run:
         else:
             asg = Assignment.empty()
         info["rejected"] = int(asg.n_rejected)
-        if self.kernels and not lay.n_planes and "constraint" not in asg.plane_kind:
+        if self.fused and not lay.n_planes and "constraint" not in asg.plane_kind:
             self._step_fused(ep, asg, info)        # the common case: no constraint planes, one kernel call
             return info
         fixed, plane_rows, point_plane = self._blocks(asg, ep, info)
@@ -678,8 +682,10 @@ class IEKF:
     name = "iekf"
 
     def __init__(self, kernels: bool | None = None) -> None:
-        """kernels: numba kernel for the normal equations (None: module default USE_KERNELS, if numba is
-        importable); compiled / loaded from the cache here, not inside the timed run()."""
+        """kernels: numba kernels (None: module default USE_KERNELS, if numba is importable): an epoch without
+        constraint planes is one iekf_kernels.fixed_epoch call (gates, iterated update, posterior), otherwise
+        the normal equations of the fixed planes are a kernel; compiled / loaded from the cache here, not inside
+        the timed run()."""
         self.kernels = kernels
         if use_kernels(USE_KERNELS if kernels is None else kernels):
             _k.warm_up()

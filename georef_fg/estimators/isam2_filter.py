@@ -5,15 +5,18 @@ previous state through F, plus Sigma_ww), assign, add only the new factors, upda
 pose is not converged (counted in ``iterations``); the newest pose's estimate and marginal (Pose3 tangent ->
 [t, theta Euler]) are the filtered solution.
 
-Backend: by default only the newest epoch's variables are kept (gtsam.IncrementalFixedLagSmoother with a lag of
-1.5 epoch intervals: the previous state is marginalised one epoch after the motion factor linked it to the new one,
-the IEKF's information flow) - constant cost per epoch. ``ISAM2Filter(full_history=True)`` keeps every
-epoch in one gtsam.ISAM2 (past poses held at their filtered linearisation point); its update cost grows with
-the chain (ECOSYSTEM.md).
+Backend (graph.incremental): by default the "window" filter - the previous and the newest state are the variables,
+all older information is one marginal factor on the previous state (explicit marginalisation; the previous state
+held at its filtered linearisation point, the IEKF's information flow; iSAM2's relinearisation rules) - constant
+cost per epoch. ``ISAM2Filter(full_history=True)`` keeps every epoch in one gtsam.ISAM2 (past poses held at
+their filtered linearisation point, the same filtered states): its update cost grows with the chain
+(ECOSYSTEM.md). ``backend="ifls"``: gtsam.IncrementalFixedLagSmoother with a lag of 1.5 epoch intervals (the
+previous state is marginalised one epoch after the motion factor linked it to the new one).
 
 diagnostics["smoothed"] ("isam2-smoothed"): the full-history iSAM2's own solution (calculateBestEstimate) or,
-by default, the whole graph the filter built, optimised once from the filtered states (Gauss-Newton steps with a
-Levenberg-Marquardt fallback, graph.batch.optimize) - same factors, same assignment, no re-assignment.
+by default, the whole graph the filter built, optimised once from the filtered states (the batch smoother's
+first round, smoother.solve_filter_run: vectorised Gauss-Newton with a Levenberg-Marquardt fallback, marginals
+from the last linearisation's Bayes tree) - same factors, same assignment, no re-assignment.
 A GTSAM failure ends the run early: the epochs done, complete=False, diagnostics["error"] the EstimationError
 text (epoch and variable).
 """
@@ -28,13 +31,14 @@ import numpy as np
 from georef_fg.estimators.base import Epoch, EstimationContext, EstimationResult, ProgressCallback
 from georef_fg.estimators.graph.batch import optimize, trajectory_result
 from georef_fg.estimators.graph.builder import make_result
-from georef_fg.estimators.graph.incremental import IncrementalRun, run_incremental
+from georef_fg.estimators.graph.incremental import FullISAM2, IncrementalRun, run_incremental
+from georef_fg.estimators.graph.keys import X
 from georef_fg.estimators.graph.plane_output import constraint_plane_diagnostics, incremental_plane_diagnostics
 from georef_fg.estimators.graph.robust_weights import count_graph
 
 log = logging.getLogger(__name__)
 
-#: lag of the filter's window in epoch intervals: the previous state stays while the new epoch is iterated
+#: lag of the "ifls" / "lag" backends in epoch intervals: the previous state stays while the new epoch is iterated
 #: (marginalising it in the same update breaks the iterations; measured against the Kalman filter)
 FILTER_LAG_EPOCHS = 1.5
 
@@ -44,17 +48,18 @@ class ISAM2Filter:
 
     name = "isam2"
 
-    def __init__(self, full_history: bool = False, smoothed: bool = True) -> None:
+    def __init__(self, full_history: bool = False, smoothed: bool = True, backend: str | None = None) -> None:
         self.full_history = full_history
+        self.backend = backend or ("isam2" if full_history else "window")   # graph.incremental.BACKENDS
         self.want_smoothed = smoothed
         self.final_relinearizations = 3
         self.run_data: IncrementalRun | None = None   # kept after run() (tests, the batch smoother)
 
     def run(self, epochs: Sequence[Epoch], ctx: EstimationContext,
             progress: ProgressCallback | None = None) -> EstimationResult:
-        lag = None if self.full_history else FILTER_LAG_EPOCHS * float(ctx.dt_s)
+        lag = FILTER_LAG_EPOCHS * float(ctx.dt_s) if self.backend in ("lag", "ifls") else None
         r = self.run_data = run_incremental(epochs, ctx, lag, self.name, progress,
-                                            keep_factors=not self.full_history)
+                                            keep_factors=self.backend != "isam2", backend=self.backend)
         K = len(r.filtered)
         complete = r.error is None and K == len(epochs)
         diagnostics: dict = {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int),
@@ -65,7 +70,7 @@ class ISAM2Filter:
         if K and self.want_smoothed:
             t0 = time.perf_counter()
             try:
-                diagnostics["smoothed"] = self.smoothed(r, complete)
+                diagnostics["smoothed"] = self.smoothed(r, complete, epochs, ctx)
             except (RuntimeError, IndexError) as exc:
                 log.warning("isam2: smoothed solution unavailable: %s", exc)
             diagnostics["smoothing_s"] = time.perf_counter() - t0
@@ -73,15 +78,24 @@ class ISAM2Filter:
         return make_result(self.name, r.records, list(t), list(th), list(C), r.iterations, r.runtime_s, complete,
                            diagnostics)
 
-    def smoothed(self, r: IncrementalRun, complete: bool) -> EstimationResult:
+    def smoothed(self, r: IncrementalRun, complete: bool, epochs: Sequence[Epoch] | None = None,
+                 ctx: EstimationContext | None = None) -> EstimationResult:
         """The smoothed trajectory of the graph the filter built (see the module docstring)."""
-        if r.backend.isam is not None:
+        if isinstance(r.backend, FullISAM2):
             isam = r.backend.isam
             for _ in range(max(1, self.final_relinearizations)):   # release the filter's frozen linearisation
                 isam.update()
             est = isam.calculateBestEstimate()
             return trajectory_result("isam2-smoothed", isam.getFactorsUnsafe(), est, r.records, r.runtime_s,
                                      complete, diagnostics=self._counts(isam.getFactorsUnsafe(), est, r))
+        if epochs is not None and ctx is not None:
+            from georef_fg.estimators.smoother import solve_filter_run   # (smoother imports this module)
+
+            sol, _ = solve_filter_run(r, epochs, ctx)      # the batch smoother's vectorised first round
+            K = len(r.records)
+            return trajectory_result("isam2-smoothed", r.graph, sol.values, r.records, r.runtime_s, complete,
+                                     diagnostics=self._counts(r.graph, sol.values, r),
+                                     marginals=[sol.marginal(X(k)) for k in range(K)])
         values = optimize(r.graph, r.values)
         return trajectory_result("isam2-smoothed", r.graph, values, r.records, r.runtime_s, complete,
                                  diagnostics=self._counts(r.graph, values, r))

@@ -111,43 +111,49 @@ def assignment_change(old: Assignment, new: Assignment) -> tuple[int, int]:
 
 
 class AssignmentTracker:
-    """assignment_change over the rounds of one run, cheaper: each epoch's points are hashed and sorted once;
-    an assignment becomes a dense plane label per distinct point of the epoch (-1: not assigned), kept for the
-    next round (whose `old` is this round's `new`), so a round costs one sorted look-up per assigned point.
-    Falls back to assignment_change when an assigned point is not one of the epoch's, occurs twice, or two of
-    the epoch's points share a hash."""
-
-    _NO_UNIVERSE = (None, None)
+    """assignment_change over the rounds of one run, cheaper: each epoch's points are indexed once (numba: a
+    hash table; numpy: sorted 64-bit hashes); an assignment becomes a dense plane label per point of the epoch
+    (-1: not assigned), kept for the next round (whose `old` is this round's `new`), so a round costs one
+    look-up per assigned point. Falls back to assignment_change when an assigned point is not one of the
+    epoch's or occurs twice (or, numpy path, two of the epoch's points share a hash)."""
 
     def __init__(self, epochs: Sequence[Epoch], kernels: bool | None = None) -> None:
         self._epochs = list(epochs)
-        self._universe: list[tuple | None] = [None] * len(self._epochs)
+        self._index: list[tuple | None] = [None] * len(self._epochs)
         self._labels: list[np.ndarray | None] = [None] * len(self._epochs)
         self._ids: dict[str, int] = {}
         self._kernels = use_kernels(kernels)
 
     def _points(self, k: int) -> tuple:
-        """(sorted distinct hashes, their bit patterns) of epoch k's points, or (None, None) on a collision."""
-        if self._universe[k] is None:
-            h, bits = _point_keys(self._epochs[k].points_b)
-            uniq = _unique_last(h, bits, np.zeros(h.size, dtype=np.int64))
-            self._universe[k] = self._NO_UNIVERSE if uniq is None else (uniq[0], uniq[1])
-        return self._universe[k]
+        """Epoch k's point index: ("table", table, log2 size, bits) or ("sorted", hashes, bits) of the distinct
+        points, or None (a hash collision on the numpy path)."""
+        if self._index[k] is None:
+            bits = np.ascontiguousarray(self._epochs[k].points_b, dtype=float).reshape(-1, 3).view(np.uint64)
+            if self._kernels:
+                table, lg = bk.point_table(bits, bk.POINT_HASH)
+                self._index[k] = ("table", table, lg, bits)
+            else:
+                h, _ = _point_keys(self._epochs[k].points_b)
+                uniq = _unique_last(h, bits, np.zeros(h.size, dtype=np.int64))
+                self._index[k] = ("none",) if uniq is None else ("sorted", uniq[0], uniq[1])
+        return self._index[k]
 
     def _dense(self, k: int, asg: Assignment) -> np.ndarray | None:
-        hu, bu = self._points(k)
-        if hu is None:
+        idx = self._points(k)
+        if idx[0] == "none":
             return None
         ids = self._ids
         per_plane = np.array([ids.setdefault(p, len(ids)) for p in asg.plane_ids], dtype=np.int64)
         labels = per_plane[np.asarray(asg.plane_index, dtype=np.int64)] if per_plane.size else \
             np.zeros(asg.n_points, dtype=np.int64)
         bits = np.ascontiguousarray(asg.points_b, dtype=float).reshape(-1, 3).view(np.uint64)
-        lab = np.full(hu.size, -1, dtype=np.int64)
-        fn = bk.dense_labels if self._kernels else bk.dense_labels_numpy
-        if fn(hu, bu, bits, labels, bk.POINT_HASH, lab):
-            return None                                   # unknown or repeated point: use the reference
-        return lab
+        if idx[0] == "table":
+            lab = np.full(idx[3].shape[0], -1, dtype=np.int64)
+            bad = bk.table_labels(idx[1], idx[2], idx[3], bits, labels, bk.POINT_HASH, lab)
+        else:
+            lab = np.full(idx[1].size, -1, dtype=np.int64)
+            bad = bk.dense_labels_numpy(idx[1], idx[2], bits, labels, bk.POINT_HASH, lab)
+        return None if bad else lab
 
     def change(self, k: int, old: Assignment, new: Assignment) -> tuple[int, int]:
         """assignment_change(old, new) of epoch k; `old` is the `new` of the previous call for k (or, at the
@@ -188,7 +194,7 @@ def build_problem(epochs: Sequence[Epoch], ctx: EstimationContext, assignments: 
         vectorise = b.kernel == "none"
     g = b.prior_factors()
     vals = gtsam.Values(values)
-    keys, pts, nrm, off, sig = [], [], [], [], []
+    keys, pts, nrm, off, sig, grp, ngr = [], [], [], [], [], [], []
     prior_k, prior_t, prior_th, prior_s = [], [], [], []
     motion_k, motion_dt, motion_s = [], [], []
     q_diag: dict[float, np.ndarray | None] = {}
@@ -207,19 +213,24 @@ def build_problem(epochs: Sequence[Epoch], ctx: EstimationContext, assignments: 
                 g.add(b.motion_factor(k, dt))
         rest, ep_rest = asg, ep
         if vectorise and asg.n_points:
-            fixed_plane = np.array([not b.is_constraint(pid, kind) for pid, kind in zip(asg.plane_ids,
-                                                                                     asg.plane_kind)], dtype=bool)
-            fixed = fixed_plane[np.asarray(asg.plane_index, dtype=np.int64)]
-            if fixed.all():
+            if not b.constraint_ids and "constraint" not in asg.plane_kind:
+                fixed = None                                  # every plane is fixed (no constraint facade)
+            else:
+                fixed_plane = np.array([not b.is_constraint(pid, kind) for pid, kind in zip(asg.plane_ids,
+                                                                                         asg.plane_kind)])
+                fixed = fixed_plane[np.asarray(asg.plane_index, dtype=np.int64)]
+            if fixed is None or fixed.all():
                 rows, rest = slice(None), _rows_of(asg, np.zeros(0, dtype=np.int64))
             else:
                 rows, rest = np.flatnonzero(fixed), _rows_of(asg, np.flatnonzero(~fixed))
-            if fixed.any():
+            if fixed is None or fixed.any():
                 keys.append(k)
                 pts.append(asg.points_b[rows])
                 nrm.append(asg.normals[rows])
                 off.append(asg.offsets[rows])
                 sig.append(asg.sigma_m[rows])
+                grp.append(np.asarray(asg.plane_index)[rows])
+                ngr.append(asg.n_planes)
         po = ep.pose_obs
         if vectorise and po is not None and b.use_pose and not b.robust_pose:
             prior_k.append(k)
@@ -232,7 +243,7 @@ def build_problem(epochs: Sequence[Epoch], ctx: EstimationContext, assignments: 
         for key in new.keys():
             if not vals.exists(key):
                 vals.insert(key, new.atOrientedPlane3(key))
-    points = PointBlocks(keys, pts, nrm, off, sig) if keys else None
+    points = PointBlocks(keys, pts, nrm, off, sig, grp, ngr) if keys else None
     priors = EulerPriorBlocks(prior_k, prior_t, prior_th, prior_s) if prior_k else None
     motion = MotionBlocks(motion_k, motion_dt, motion_s) if motion_k else None
     return BatchProblem(g, len(assignments), points, priors, motion), vals
@@ -307,6 +318,9 @@ class BatchSmoother:
         if offered is not None:
             r = offered.run_data
             why = filter_run_mismatch(r, epochs, ctx)
+            own = getattr(ISAM2Filter(smoothed=False), "backend", None)
+            if why is None and getattr(offered, "backend", None) != own:
+                why = f"the filter ran with backend {getattr(offered, 'backend', None)!r}, the smoother's is {own!r}"
             if why is None:
                 complete = r.error is None and len(r.records) == len(epochs)
                 t, th, C = zip(*r.filtered) if r.filtered else ((), (), ())

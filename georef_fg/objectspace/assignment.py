@@ -74,7 +74,10 @@ and over the assigned planes to name them):
 
 Speed: with numba installed the per-point loops run in `assignment_kernels` (one pass over the points per step
 instead of ~250 numpy calls per assign()); the numpy code in this module stays the reference
-(`PlaneAssigner(kernels=False)`, module flag USE_KERNELS, environment GEOREF_FG_NO_NUMBA=1).
+(`PlaneAssigner(kernels=False)`, module flag USE_KERNELS, environment GEOREF_FG_NO_NUMBA=1). With the facade
+grid and all DTM cell planes cached, all of assign() is three kernel calls (`assignment_kernels.FusedAssigner`);
+a configuration with a stage the fused kernels do not contain (the opt-in robust gates) takes the stage-wise
+path below, so a new stage must be added there or to `FusedAssigner.applies`.
 
 Output (`estimators.base.Assignment`): points grouped by plane (model facades by facade index, then DTM cells
 by cell id; within a plane the input order), plane_kind "model" / "dtm" / "constraint" (facade ids listed in

@@ -9,6 +9,7 @@ does not call them then.
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -919,12 +920,12 @@ class FusedAssigner:
     @staticmethod
     def applies(a) -> bool:
         """Whether the fused path covers this PlaneAssigner's configuration (else: the stage-wise path). Any
-        opt-in stage the fused kernels do not contain (robust gates: occluder test, facade consensus) keeps
-        the stage-wise path."""
+        opt-in stage of assign_with_stats the fused kernels do not contain (the occluder test of
+        robust_gates) keeps the stage-wise path (the facade consensus wraps the assigner: no stage of its own)."""
         cfg = a.cfg
         if not (a._kernels and a._has_facades and a._grid is not None):
             return False
-        if getattr(cfg, "occluder_test", False) or getattr(cfg, "facade_consensus", False):
+        if getattr(cfg, "occluder_test", False):
             return False
         if a.dtm is not None:
             n_cells = int(getattr(a.dtm, "n_cells", 0))
@@ -967,7 +968,8 @@ class FusedAssigner:
                                   float(dev), int(nx), int(ny), np.ascontiguousarray(valid, dtype=np.bool_))
             _, cn, cd = a._cell_cache
             n_cells = int(cn.shape[0])
-        self._slot = np.full(F + n_cells + 1, -1, dtype=np.int64)
+        self._slot = np.full(F + n_cells + 1, -1, dtype=np.int64)   # scratch of group_robust_slots ...
+        self._lock = threading.Lock()                                  # ... hence one assign() at a time
         surface = cfg.max_surface_angle_deg < 90.0
         self._tail_args = (float(cfg.dtm_gate_m), float(cfg.gate_k_sigma), float(cfg.max_gate_m), F,
                            float(cfg.mad_k), float(am.MAD_SCALE_FLOOR_M), float(am._MAD_TO_SIGMA), self._slot,
@@ -984,6 +986,10 @@ class FusedAssigner:
     def assign(self, P: np.ndarray, N: int, n_nonfinite: int, pose, C: np.ndarray | None, E: np.ndarray):
         """(Assignment, AssignmentStats) for finite body points P (M,3) of N input points (n_nonfinite
         dropped), the predicted pose, C the symmetrised pose covariance or None, E = _rate_matrix(theta)."""
+        with self._lock:
+            return self._assign(P, N, n_nonfinite, pose, C, E)
+
+    def _assign(self, P: np.ndarray, N: int, n_nonfinite: int, pose, C: np.ndarray | None, E: np.ndarray):
         a = self.a
         P = np.ascontiguousarray(P, dtype=np.float64)
         Q, Pw, fi, o3d = fused_front(P, np.ascontiguousarray(pose.theta, dtype=np.float64),
@@ -1001,18 +1007,19 @@ class FusedAssigner:
             *self._tail_args)
         K = pts.shape[0]
         G = planes.shape[0]
+        counts = {"n_input": N, "n_nonfinite": n_nonfinite, "n_model_gate": n_gate, "n_model_polygon": n_poly,
+                  "n_dtm_gate": n_dtm, "n_mad_rejected": n_mad, "n_small_plane_rejected": n_small,
+                  "n_surface_rejected": n_surface, "n_ambiguous": n_amb}
         if K == 0:
-            stats = self._stats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small,
-                                n_surface_rejected=n_surface, n_ambiguous=n_amb)
             return self._asg(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
-                             np.zeros(0, dtype=int), (), (), n_rejected=N), stats
+                             np.zeros(0, dtype=int), (), (), n_rejected=N), self._stats(**counts)
         pl = planes.tolist()
         ids = tuple(map(self._fid.__getitem__, pl[:n_mpl])) + tuple(map(self._dtm_ids.__getitem__, pl[n_mpl:]))
         kinds = tuple(map(self._fkind.__getitem__, pl[:n_mpl])) + ("dtm",) * (G - n_mpl)
         asg = self._asg(points_b=pts, normals=nrm, offsets=off, sigma_m=sig, plane_index=pidx, plane_ids=ids,
                         plane_kind=kinds, n_rejected=int(N - K))
-        stats = self._stats(N, n_nonfinite, n_gate, n_poly, n_dtm, n_mad, n_small, n_model, K - n_model, n_mpl,
-                            G - n_mpl, n_surface, n_amb)
+        stats = self._stats(n_model_assigned=n_model, n_dtm_assigned=K - n_model, n_model_planes=n_mpl,
+                            n_dtm_planes=G - n_mpl, **counts)
         return asg, stats
 
 

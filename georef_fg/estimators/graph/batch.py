@@ -5,6 +5,11 @@ Cost model (graphs of Python CustomFactors): every pass over the graph - ``graph
 :func:`solve` therefore makes one pass per Gauss-Newton iteration: the linearisation at a candidate gives both
 its error (0.5 |b|^2 of the whitened system, exact for Gaussian noise models) and the next step, and the last
 linearisation's Bayes tree gives the marginal covariances (no second linearisation as in gtsam.Marginals).
+
+BatchProblem (the smoother's graph without robust kernels): the common factors - points on fixed planes (as
+per-plane moments), Euler pose priors, constant-velocity steps - are kept as arrays and linearised vectorised
+into one HessianFactor per pose and one JacobianFactor per motion step (plus gtsam's BetweenFactorVector for the
+velocity rows); the same rows as the CustomFactors of graph.factors (tests/test_smoother_batch.py).
 """
 from __future__ import annotations
 
@@ -80,33 +85,62 @@ class PointBlocks:
     the rows of factors.point_plane_factor, linearised into one 6x6 normal-equation block per pose
     (batch_kernels, numba or its numpy reference) instead of one Python CustomFactor call each.
 
-    index (B,) pose numbers k of X(k); per block points_b, normals (N_b,3), offsets, sigma_m (N_b,) (kept as
-    given, not copied when C-contiguous float64).
+    index (B,) pose numbers k of X(k); per block points_b, normals (N_b,3), offsets, sigma_m (N_b,) and,
+    optionally, groups (N_b,) plane numbers in [0, n_groups_b): then a block whose planes each have one normal
+    is reduced once to per-plane moments (batch_kernels.plane_moments) and a linearisation costs O(planes);
+    other blocks are evaluated point by point. Arrays are kept as given (not copied when C-contiguous float64).
     """
 
     def __init__(self, index: Sequence[int], points_b: Sequence[np.ndarray], normals: Sequence[np.ndarray],
                  offsets: Sequence[np.ndarray], sigma_m: Sequence[np.ndarray],
+                 groups: Sequence[np.ndarray] | None = None, n_groups: Sequence[int] | None = None,
                  kernels: bool | None = None) -> None:
         def arr(a):
             return np.ascontiguousarray(a, dtype=float)
 
+        self.kernels = use_kernels(kernels)
         self.index = np.asarray(index, dtype=np.int64)
         self.blocks = [(arr(p).reshape(-1, 3), arr(n).reshape(-1, 3), arr(d).reshape(-1), arr(s).reshape(-1))
                        for p, n, d, s in zip(points_b, normals, offsets, sigma_m)]
-        self.kernels = use_kernels(kernels)
+        self.per_point = list(range(len(self.blocks)))      # blocks evaluated point by point
+        self.moments: tuple | None = None                    # (pose, normal, S0, c, C2, dbar, Dd, Cqd)
+        if groups is not None:
+            self._reduce(groups, n_groups)
+
+    def _reduce(self, groups, n_groups) -> None:
+        fn = bk.plane_moments if self.kernels else bk.plane_moments_numpy
+        ng = np.asarray(n_groups, dtype=np.int64)
+        off = np.zeros(ng.size + 1, dtype=np.int64)
+        np.cumsum(ng, out=off[1:])
+        T = int(off[-1])
+        S0, c, C2, dbar = np.zeros(T), np.zeros((T, 3)), np.zeros((T, 3, 3)), np.zeros(T)
+        Dd, Cqd, normal = np.zeros(T), np.zeros((T, 3)), np.zeros((T, 3))
+        rest = []
+        for b, ((pb, n, d, s), gi) in enumerate(zip(self.blocks, groups)):
+            sl = slice(int(off[b]), int(off[b + 1]))
+            if fn(pb, n, d, s, np.ascontiguousarray(gi, dtype=np.int64), int(ng[b]), S0[sl], c[sl], C2[sl],
+                  dbar[sl], Dd[sl], Cqd[sl], normal[sl]):
+                rest.append(b)                               # a plane with several normals: point by point
+                S0[sl] = 0.0
+        self.per_point = rest
+        keep = S0 > 0
+        if keep.any():
+            pose = np.repeat(self.index, ng)[keep]
+            self.moments = (pose, normal[keep], S0[keep], c[keep], C2[keep], dbar[keep], Dd[keep], Cqd[keep])
 
     def __len__(self) -> int:
         return int(self.index.size)
 
-    def hessians(self, pa: PoseArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(G (B,6,6), g (B,6), f (B,)) of the blocks at the poses `pa` (batch_kernels)."""
+    def accumulate(self, pa: PoseArrays, G: np.ndarray, g: np.ndarray, f: np.ndarray) -> None:
+        """Adds the blocks' (G, g, f) at the poses `pa` to the per-pose G (K,6,6), g (K,6), f (K,)."""
+        if self.moments is not None:
+            fn = bk.moment_normal_equations if self.kernels else bk.moment_normal_equations_numpy
+            fn(pa.R, pa.t, *self.moments, G, g, f)
         fn = bk.point_plane_hessian if self.kernels else bk.point_plane_hessian_numpy
-        B = len(self.blocks)
-        G, g, f = np.zeros((B, 6, 6)), np.zeros((B, 6)), np.zeros(B)
-        R, t = pa.R, pa.t
-        for b, (k, (pb, n, d, s)) in enumerate(zip(self.index.tolist(), self.blocks)):
-            f[b] = fn(R[k], t[k], pb, n, d, s, G[b], g[b])
-        return G, g, f
+        for b in self.per_point:
+            k = int(self.index[b])
+            pb, n, d, s = self.blocks[b]
+            f[k] += fn(pa.R[k], pa.t[k], pb, n, d, s, G[k], g[k])
 
     def sq_error(self, pa: PoseArrays) -> float:
         return float(sum(bk.point_plane_sq_error(pa.R[k], pa.t[k], pb, n, d, s)
@@ -143,9 +177,12 @@ class EulerPriorBlocks:
         J[:, 3:6, 0:3] = pa.B[i]
         return e, J * self.w[:, :, None]
 
-    def hessians(self, pa: PoseArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def accumulate(self, pa: PoseArrays, G: np.ndarray, g: np.ndarray, f: np.ndarray) -> None:
+        """Adds the priors' (G, g, f) at the poses `pa` to the per-pose arrays."""
         e, J = self._rows(pa)
-        return (np.einsum("pri,prj->pij", J, J), -np.einsum("pri,pr->pi", J, e), np.einsum("pr,pr->p", e, e))
+        np.add.at(G, self.index, np.einsum("pri,prj->pij", J, J))
+        np.add.at(g, self.index, -np.einsum("pri,pr->pi", J, e))
+        np.add.at(f, self.index, np.einsum("pr,pr->p", e, e))
 
     def sq_error(self, pa: PoseArrays) -> float:
         return float(np.sum(self._rows(pa)[0] ** 2))
@@ -253,10 +290,7 @@ class BatchProblem:
         has = np.zeros(self.n_poses, dtype=bool)
         for blk in (self.points, self.priors):
             if blk is not None and len(blk):
-                Gb, gb, fb = blk.hessians(pa)
-                np.add.at(G, blk.index, Gb)
-                np.add.at(g, blk.index, gb)
-                np.add.at(f, blk.index, fb)
+                blk.accumulate(pa, G, g, f)
                 has[blk.index] = True
         for k in np.flatnonzero(has):
             linear.push_back(gtsam.HessianFactor(X(int(k)), G[k], g[k], float(f[k])))

@@ -23,8 +23,7 @@ from georef_fg.conventions import FloatArray, Plane, Pose
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult
 from georef_fg.estimators.graph import factors as fac
 from georef_fg.estimators.graph.keys import PlaneKeys, V, X, key_name
-from georef_fg.estimators.graph.tangent import (euler_from_matrix, joint_tangent_cov_to_euler,
-                                                 tangent_cov_to_euler)
+from georef_fg.estimators.graph.tangent import euler_from_matrix, euler_from_tangent_jacobian, tangent_cov_to_euler
 from georef_fg.estimators.state import StateLayout, effective_dt, process_noise
 
 log = logging.getLogger(__name__)
@@ -78,6 +77,7 @@ class GraphBuilder:
         self.dt = float(ctx.dt_s)
         self._process = cfg.process
         self._Q: dict[float, FloatArray] = {}
+        self._motion_parts: dict[float, tuple] = {}
         self.Q = self.process_noise(self.dt)
         self.P0 = fac.initial_covariance(cfg.initial)
         self.kernel = cfg.graph.robust_kernel
@@ -126,19 +126,27 @@ class GraphBuilder:
 
     def motion_factor(self, k: int, dt: float | None = None) -> gtsam.CustomFactor:
         dt = self.dt if dt is None else dt
-        return fac.constant_velocity_factor(X(k - 1), V(k - 1), X(k), V(k), dt, self.process_noise(dt))
+        parts = self._motion_parts.get(dt)
+        if parts is None:
+            parts = self._motion_parts[dt] = fac.constant_velocity_parts(dt, self.process_noise(dt))
+        return fac.constant_velocity_factor(X(k - 1), V(k - 1), X(k), V(k), dt, self.process_noise(dt), parts)
 
     def predict(self, pose: gtsam.Pose3, vel: FloatArray, cov12_tangent: FloatArray | None,
                 dt: float | None = None) -> tuple[gtsam.Pose3, FloatArray, FloatArray]:
         """x^- = F x, P^- = F P F^T + Q with P the joint (X, V) marginal mapped to [t, theta, v_t, v_theta];
         returns (pose^-, velocity^-, P^- (12,12) Euler)."""
         dt = self.dt if dt is None else dt
-        pose_p, vel_p = fac.predict_state(pose, vel, dt)
+        R = pose.rotation().matrix()
+        th = np.array(euler_from_matrix(R))
+        v = np.asarray(vel, dtype=float)
+        pose_p = fac.pose_from_euler(pose.translation() + dt * v[0:3], th + dt * v[3:6])
+        vel_p = v.copy()
         if cov12_tangent is None:
             return pose_p, vel_p, self.P0.copy()
-        P = joint_tangent_cov_to_euler(cov12_tangent, pose.rotation().matrix())
-        F = fac.transition_matrix(dt)
-        Pp = F @ P @ F.T + self.process_noise(dt)
+        T = fac.transition_matrix(dt)                  # F J: the tangent -> Euler map, then the transition
+        J = euler_from_tangent_jacobian(R, th)
+        T[0:6, 0:6] = J
+        Pp = T @ np.asarray(cov12_tangent, dtype=float) @ T.T + self.process_noise(dt)
         return pose_p, vel_p, 0.5 * (Pp + Pp.T)
 
     # -- measurements -------------------------------------------------------------------------------------------

@@ -25,13 +25,20 @@ from typing import Sequence
 
 import gtsam
 import numpy as np
+from scipy.linalg import lapack as _lapack
 
+from georef_fg._numba import use_kernels
 from georef_fg.config import InitialSigmas, ProcessNoise, deg
 from georef_fg.conventions import FloatArray, Plane, Pose
+from georef_fg.estimators.graph import factor_kernels as _fk
 from georef_fg.estimators.graph.tangent import (euler_cov_to_tangent, euler_from_matrix,
                                                  inverse_rate_matrix)
 
 _TWO_PI = 2.0 * math.pi
+
+#: the callbacks of the constant-velocity, Euler pose-prior and point-group factors run the numba kernels of
+#: graph.factor_kernels (False: their numpy code, the reference; tests compare both)
+_KERNELS = use_kernels(None)
 
 #: sigma of the perfect-measurement rows of the plane relations (verticality etc.), unitless (normal components).
 RELATION_SIGMA = 1e-6
@@ -47,8 +54,12 @@ def _wrap(a: FloatArray) -> FloatArray:
 _ISOTROPIC: dict[tuple[int, float], gtsam.noiseModel.Base] = {}
 
 
+_DIAGONAL: dict[tuple[float, ...], gtsam.noiseModel.Base] = {}
+
+
 def diagonal_noise(sigmas: FloatArray) -> gtsam.noiseModel.Base:
-    """Diagonal noise model; isotropic (cached, immutable) when all sigmas are equal."""
+    """Diagonal noise model; isotropic (cached, immutable) when all sigmas are equal; short diagonal ones (<= 12
+    sigmas, e.g. the pose information's) cached by value too (gtsam noise models are immutable)."""
     s = np.asarray(sigmas, dtype=float)
     if s.size and s.min() == s.max():
         key = (int(s.size), float(s[0]))
@@ -57,6 +68,14 @@ def diagonal_noise(sigmas: FloatArray) -> gtsam.noiseModel.Base:
             if len(_ISOTROPIC) > 4096:
                 _ISOTROPIC.clear()
             m = _ISOTROPIC[key] = gtsam.noiseModel.Isotropic.Sigma(*key)
+        return m
+    if s.size <= 12:
+        dkey = tuple(s.tolist())
+        m = _DIAGONAL.get(dkey)
+        if m is None:
+            if len(_DIAGONAL) > 4096:
+                _DIAGONAL.clear()
+            m = _DIAGONAL[dkey] = gtsam.noiseModel.Diagonal.Sigmas(s)
         return m
     return gtsam.noiseModel.Diagonal.Sigmas(s)
 
@@ -190,6 +209,11 @@ def _rate_rows(R: FloatArray, th: tuple[float, float, float]) -> FloatArray:
 def _euler_pose_prior_error(t_obs: FloatArray, theta_obs: FloatArray, key: int, this, values: gtsam.Values,
                             H) -> FloatArray:
     M = values.atPose3(key).matrix()
+    if _KERNELS:
+        e, J = _fk.euler_prior_rows(M, t_obs, theta_obs)
+        if H is not None:
+            H[0] = J
+        return e
     R = M[0:3, 0:3]
     th = euler_from_matrix(R)
     e = np.empty(6)
@@ -209,6 +233,11 @@ def _constant_velocity_error(dt: float, kx0: int, kv0: int, kx1: int, kv1: int, 
                              this, values: gtsam.Values, H) -> FloatArray:
     M0, M1 = values.atPose3(kx0).matrix(), values.atPose3(kx1).matrix()
     v0, v1 = values.atVector(kv0), values.atVector(kv1)
+    if _KERNELS:
+        e, Hx0, Hx1 = _fk.constant_velocity_rows(M0, M1, v0, v1, dt)
+        if H is not None:
+            H[0], H[1], H[2], H[3] = Hx0, Hv0, Hx1, Hv1
+        return e
     R0, R1 = M0[0:3, 0:3], M1[0:3, 0:3]
     th0, th1 = euler_from_matrix(R0), euler_from_matrix(R1)
     e = np.empty(12)
@@ -246,6 +275,17 @@ def unit_noise(dim: int) -> gtsam.noiseModel.Base:
     return m
 
 
+def _qr_r(A: FloatArray) -> FloatArray:
+    """R (min(N, n), n) of the QR decomposition of A (N, n) (LAPACK dgeqrf; numpy.linalg.qr(A, "r"))."""
+    N, n = A.shape
+    if N == 0:
+        return np.zeros((0, n))
+    qr, _, _, info = _lapack.dgeqrf(np.asfortranarray(A), overwrite_a=1)
+    if info != 0:                                 # pragma: no cover - only for invalid arguments
+        return np.linalg.qr(A, mode="r")
+    return np.triu(qr[:min(N, n)])
+
+
 def point_plane_sufficient_rows(points_b: FloatArray, normals: FloatArray, offsets: FloatArray,
                                 sigma_m: FloatArray) -> FloatArray:
     """[L | c] (r, 13), r = min(N, 13), upper triangular, with
@@ -256,20 +296,18 @@ def point_plane_sufficient_rows(points_b: FloatArray, normals: FloatArray, offse
     are reduced by an orthogonal transformation (QR of the (N, 13) matrix), so the cost, its gradient and its
     Gauss-Newton Hessian are those of the N rows (also rank-deficient groups: r rows, some ~0); the last column
     carries the part of d that no pose can explain (a constant row of the residual, zero Jacobian)."""
-    pb = np.asarray(points_b, dtype=float)
-    w = 1.0 / np.asarray(sigma_m, dtype=float)
-    nw = np.asarray(normals, dtype=float) * w[:, None]
-    N = pb.shape[0]
-    A = np.empty((N, 13))
-    A[:, 0:9] = (pb[:, :, None] * nw[:, None, :]).reshape(N, 9)
-    A[:, 9:12] = nw
-    A[:, 12] = np.asarray(offsets, dtype=float) * w
-    return np.linalg.qr(A, mode="r")
+    A = _fk.sufficient_matrix(points_b, normals, offsets, 1.0 / np.asarray(sigma_m, dtype=float))
+    return _qr_r(A)
 
 
 def _point_plane_group_error(L9: FloatArray, L3: FloatArray, c: FloatArray, key: int,
                              this: gtsam.CustomFactor, values: gtsam.Values, H) -> FloatArray:
     M = values.atPose3(key).matrix()
+    if _KERNELS:
+        e, J = _fk.point_plane_group_rows(M, L9, L3, c)
+        if H is not None:
+            H[0] = J
+        return e
     R = M[0:3, 0:3]
     e = L9 @ M[0:3, 0:3].T.ravel() + L3 @ M[0:3, 3] - c
     if H is not None:
@@ -289,7 +327,7 @@ def coplanarity_sufficient_rows(points_b: FloatArray, sigma_m: FloatArray) -> Fl
     A = np.empty((pb.shape[0], 4))
     A[:, 0:3] = pb * w[:, None]
     A[:, 3] = w
-    return np.linalg.qr(A, mode="r")
+    return _qr_r(A)
 
 
 def _coplanarity_group_error(S: FloatArray, kx: int, kp: int, this, values: gtsam.Values, H) -> FloatArray:
@@ -448,9 +486,10 @@ def tangent_pose_prior_factor(key: int, t: FloatArray, theta: FloatArray, cov_eu
     return gtsam.PriorFactorPose3(key, to_gtsam_pose(t, theta), gtsam.noiseModel.Gaussian.Covariance(cov))
 
 
-def constant_velocity_factor(kx0: int, kv0: int, kx1: int, kv1: int, dt_s: float,
-                             cov_ww: FloatArray) -> gtsam.CustomFactor:
-    """x_k - F x_{k-1} ~ N(0, Sigma_ww) in [t, theta, v_t, v_theta] (thesis Eq. 5.10a), on (X, V, X', V')."""
+def constant_velocity_parts(dt_s: float, cov_ww: FloatArray) -> tuple[gtsam.noiseModel.Base, FloatArray,
+                                                                       FloatArray]:
+    """(noise model of Sigma_ww, d e / d V(k-1), d e / d V(k)) of a constant-velocity step (constant per dt;
+    the builder caches them)."""
     C = np.asarray(cov_ww, dtype=float)
     if np.count_nonzero(C - np.diag(np.diagonal(C))) == 0:
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diagonal(C)))
@@ -461,6 +500,14 @@ def constant_velocity_factor(kx0: int, kv0: int, kx1: int, kv1: int, dt_s: float
     Hv0[6:12, 0:6] = -np.eye(6)
     Hv1 = np.zeros((12, 6))
     Hv1[6:12, 0:6] = np.eye(6)
+    return noise, Hv0, Hv1
+
+
+def constant_velocity_factor(kx0: int, kv0: int, kx1: int, kv1: int, dt_s: float,
+                             cov_ww: FloatArray, parts: tuple | None = None) -> gtsam.CustomFactor:
+    """x_k - F x_{k-1} ~ N(0, Sigma_ww) in [t, theta, v_t, v_theta] (thesis Eq. 5.10a), on (X, V, X', V').
+    parts: constant_velocity_parts(dt_s, cov_ww), if already made."""
+    noise, Hv0, Hv1 = constant_velocity_parts(dt_s, cov_ww) if parts is None else parts
     return gtsam.CustomFactor(noise, [kx0, kv0, kx1, kv1],
                               partial(_constant_velocity_error, float(dt_s), kx0, kv0, kx1, kv1, Hv0, Hv1))
 

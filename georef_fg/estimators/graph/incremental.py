@@ -3,14 +3,30 @@
 Per epoch k: predict X(k), V(k) with the constant-velocity model and propagate the joint marginal of
 (X(k-1), V(k-1)) (P^- = F P F^T + Sigma_ww, in [t, theta, v_t, v_theta]); assign the points with the predicted
 pose and the pose block of P^-; add ONLY the new factors and variables; update; then extra updates while the
-newest pose is not converged (IEKF-like iterations, see :func:`_iterate`).
+newest pose is not converged (IEKF-like iterations, see :func:`_iterate`). The joint marginal of (X(k), V(k)) is
+computed once per epoch: its pose block is the output covariance, the whole is the next epoch's prediction input.
 
-Two backends (ECOSYSTEM.md: iSAM2 update cost grows on long chains):
-- ``lag_s=None``: one gtsam.ISAM2 over the whole history; past poses are held at their filtered linearisation
-  point (noRelinKeys, as the IEKF never revisits them) and the iSAM2 holds the full smoothed solution at the end;
-- ``lag_s`` given: gtsam.IncrementalFixedLagSmoother; variables older than the lag are marginalised (their
-  linearisation frozen in the marginal, as in the IEKF); constant cost and memory per epoch. With lag < dt
-  this is the pure filter: only the newest epoch's variables are kept.
+Backends (``backend=``; every update follows iSAM2's rules: new variables start at delta = 0, a variable is
+relinearised at the start of an update (every relinearize_skip-th) when its delta exceeds the per-type
+threshold (builder.relinearize_thresholds: V never), variables in a marginal factor keep their linearisation
+point from then on):
+
+- ``"window"`` (the iSAM2 filter's default, :class:`WindowFilter`): only the previous and the newest state
+  (and the constraint planes) are variables; everything older is ONE Gaussian factor on the previous state (the
+  marginal, explicitly: eliminate the older state, keep the remaining factor as a LinearContainerFactor), the
+  previous state held at its linearisation point as in the IEKF. Each update linearises only new or
+  relinearised factors and eliminates a 24 (+3 per plane) dof system. gtsam.ISAM2 on such a window takes its
+  batch path every update (more than 65 % of the variables affected), relinearising every factor each time.
+- ``"isam2"``: one gtsam.ISAM2 over the whole history, past poses held at their filtered linearisation point
+  (noRelinKeys); the iSAM2 holds the full smoothed solution at the end. The reference for "window" (same
+  linearisation, same filtered states); its update cost grows with the chain (ECOSYSTEM.md).
+- ``"lag"`` (the fixed-lag smoother's default, :class:`LagSmoother`): gtsam.ISAM2 with the variables older than
+  the lag marginalised (ISAM2.marginalizeLeaves) and iSAM2's own elimination ordering (the keys of new factors
+  last: chronological on the chain, the oldest state a leaf), so an update re-eliminates only the newest
+  cliques; constant cost and memory per epoch.
+- ``"ifls"``: gtsam.IncrementalFixedLagSmoother (same graph and marginalisation as "lag"; its two-group ordering
+  constraint - marginalisable / rest - lets CCOLAMD interleave the window, and the marginalised variables'
+  children are re-eliminated every update: cost ~ window length). Kept as the reference for "lag".
 """
 from __future__ import annotations
 
@@ -25,57 +41,314 @@ import numpy as np
 
 from georef_fg.errors import EstimationError
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, ProgressCallback
-from georef_fg.estimators.graph.builder import (EpochRecord, GraphBuilder, describe_gtsam_error, isam2_params,
-                                                needs_relinearization, pose_and_cov, pose_of, record_of,
-                                                state_change)
+from georef_fg.estimators.graph.builder import (TRANSLATION_RELINEARIZE_FACTOR, EpochRecord, GraphBuilder,
+                                                describe_gtsam_error, isam2_params, needs_relinearization,
+                                                pose_and_cov, pose_of, record_of, state_change)
+from georef_fg.estimators.graph.factor_kernels import schur_solve
 from georef_fg.estimators.graph.keys import V, X, key_name
 from georef_fg.estimators.graph.robust_weights import IncrementalCounter
 
 log = logging.getLogger(__name__)
 
+BACKENDS = ("window", "isam2", "lag", "ifls")
+_X_CHR, _V_CHR = ord("x"), ord("v")
 
-class _Backend:
-    """Uniform access to ISAM2 (full history) or IncrementalFixedLagSmoother."""
 
-    def __init__(self, params: gtsam.ISAM2Params, lag_s: float | None) -> None:
-        self.lag_s = lag_s
-        if lag_s is None:
-            self.isam = gtsam.ISAM2(params)
-            self.fls = None
-            self.frozen = gtsam.KeyList()
-        else:
-            params.findUnusedFactorSlots = True           # reuse the slots of marginalised factors
-            self.fls = gtsam.IncrementalFixedLagSmoother(float(lag_s), params)
-            self.isam = None
+def _indeterminant(key: int) -> RuntimeError:
+    """The error gtsam raises for a singular system, naming the variable (builder.describe_gtsam_error)."""
+    return RuntimeError(f"Indeterminant linear system detected near variable {int(key)} "
+                        f"({key_name(key)}): the system is not positive definite")
 
+
+class WindowFilter:
+    """The filter's window: previous state (held), newest state, constraint planes; older information as one
+    marginal factor on the previous state and the planes. See the module docstring ("window").
+
+    Per update: relinearise (iSAM2's rules), linearise the factors whose variables moved (gtsam, cached
+    otherwise), assemble their Hessian (gtsam GaussianFactorGraph.hessian) plus the marginal prior, eliminate the
+    previous state (Schur complement) and solve (factor_kernels.schur_solve, Cholesky; a zero pivot raises
+    gtsam's "Indeterminant linear system ... near variable" error for that variable). The Schur complement is
+    the marginal information of (X(k), V(k), planes) at their linearisation points: its inverse is the joint
+    covariance, and at :meth:`freeze` it becomes the prior of the next epoch (those linearisation points fixed
+    from then on, as gtsam.ISAM2.marginalizeLeaves fixes the variables of a marginal factor).
+    """
+
+    isam = None
+    fls = None
+
+    def __init__(self, graph_cfg) -> None:
+        thr = float(graph_cfg.relinearize_threshold)
+        self._thr_x = np.array([thr] * 3 + [TRANSLATION_RELINEARIZE_FACTOR * thr] * 3)
+        self._thr_p = thr
+        self._skip = int(graph_cfg.relinearize_skip)
+        self._n_updates = 0
+        self.theta = gtsam.Values()                 # linearisation points of the window's variables
+        self.delta: dict[int, np.ndarray] = {}      # latest solution (tangent at theta)
+        self.fixed: set[int] = set()                # never relinearised (previous state, planes in the prior)
+        self.prev: list[int] = []                   # the previous state's keys (eliminated first)
+        self._prior: tuple[list[int], np.ndarray, np.ndarray] | None = None   # keys, information, vector
+        self._entries: list[list] = []              # [nonlinear factor, keys, cached linear factor or None]
+        self._keys: list[int] = []                  # the solved (not eliminated) keys, in the solution's order
+        self._slices: dict[int, slice] = {}         # their blocks in the solution
+        self._cov: np.ndarray | None = None
+        self._marginal: tuple[np.ndarray, np.ndarray] | None = None
+
+    @staticmethod
+    def _dim(key: int) -> int:
+        return 6 if gtsam.Symbol(key).chr() in (_X_CHR, _V_CHR) else 3
+
+    # -- updates ------------------------------------------------------------------------------------------------
     def update(self, g: gtsam.NonlinearFactorGraph | None = None, values: gtsam.Values | None = None,
-               stamps: dict[int, float] | None = None) -> None:
-        g = gtsam.NonlinearFactorGraph() if g is None else g
-        values = gtsam.Values() if values is None else values
-        if self.fls is None:
-            self.isam.update(g, values, [], None, self.frozen)
-        else:
-            self.fls.update(g, values, stamps or {})
+               stamps=None) -> None:
+        if values is not None and values.size():
+            self.theta.insert(values)
+            for key in values.keys():
+                self.delta[int(key)] = np.zeros(self._dim(int(key)))
+        if g is not None:
+            for i in range(g.size()):
+                f = g.at(i)
+                if f is not None:
+                    self._entries.append([f, [int(k) for k in f.keys()], None])
+        self._n_updates += 1
+        if self._n_updates % self._skip == 0:
+            self._relinearize()
+        self._solve()
+
+    def _relinearize(self) -> None:
+        moved = []
+        for key, d in self.delta.items():
+            if key in self.fixed:
+                continue
+            c = gtsam.Symbol(key).chr()
+            if c == _V_CHR:
+                continue                             # V enters linearly: never relinearised (as in iSAM2)
+            if (np.any(np.abs(d) > self._thr_x) if c == _X_CHR else np.max(np.abs(d)) > self._thr_p):
+                moved.append(key)
+        if not moved:
+            return
+        for key in moved:
+            if gtsam.Symbol(key).chr() == _X_CHR:
+                self.theta.update(key, self.theta.atPose3(key).retract(self.delta[key]))
+            else:
+                self.theta.update(key, self.theta.atOrientedPlane3(key).retract(self.delta[key]))
+            self.delta[key] = np.zeros_like(self.delta[key])
+        ms = set(moved)
+        for e in self._entries:
+            if e[2] is not None and not ms.isdisjoint(e[1]):
+                e[2] = None
+
+    def _solve(self) -> None:
+        linear = gtsam.GaussianFactorGraph()
+        present: set[int] = set()
+        for e in self._entries:
+            if e[2] is None:
+                e[2] = e[0].linearize(self.theta)
+            linear.push_back(e[2])
+            present.update(e[1])
+        prior_keys = self._prior[0] if self._prior is not None else []
+        prev = [k for k in self.prev if k in present or k in prior_keys]
+        rest = sorted((present | set(prior_keys)) - set(prev),
+                      key=lambda k: (gtsam.Symbol(k).chr() not in (_X_CHR, _V_CHR), k))
+        order = prev + rest
+        offs, o = {}, 0
+        for key in order:
+            offs[key] = o
+            o += self._dim(key)
+        n, p = o, sum(self._dim(k) for k in prev)
+        A = np.zeros((n, n))
+        b = np.zeros(n)
+        if linear.size():
+            ordering = gtsam.Ordering()
+            idx = []
+            for key in order:
+                if key in present:
+                    ordering.push_back(key)
+                    idx.extend(range(offs[key], offs[key] + self._dim(key)))
+            H, eta = linear.hessian(ordering)
+            if len(idx) == n:
+                A += H
+                b += eta
+            else:
+                ix = np.asarray(idx)
+                A[np.ix_(ix, ix)] += H
+                b[ix] += eta
+        if self._prior is not None:
+            pk, Ap, bp = self._prior
+            ix = np.concatenate([np.arange(offs[k], offs[k] + self._dim(k)) for k in pk])
+            A[np.ix_(ix, ix)] += Ap
+            b[ix] += bp
+        x, cov, Am, bm, bad = schur_solve(A, b, p)
+        if bad >= 0:
+            raise _indeterminant(next(k for k in order if offs[k] <= bad < offs[k] + self._dim(k)))
+        for key in order:
+            self.delta[key] = x[offs[key]:offs[key] + self._dim(key)]
+        self._keys = rest
+        self._slices = {k: slice(offs[k] - p, offs[k] - p + self._dim(k)) for k in rest}
+        self._cov, self._marginal = cov, (Am, bm)
 
     def freeze(self, *keys: int) -> None:
-        if self.fls is None:
-            for k in keys:
-                self.frozen.push_back(k)
+        """End of an epoch: `keys` (X(k), V(k)) become the previous state; the previous one is marginalised
+        (its information is in the marginal of the last solve, the prior from now on)."""
+        for key in self.prev:
+            if self.theta.exists(key):
+                self.theta.erase(key)
+            self.delta.pop(key, None)
+        self._prior = (list(self._keys), self._marginal[0], self._marginal[1])
+        self._entries = []
+        self.prev = [int(k) for k in keys]
+        self.fixed = set(self._keys)
 
-    def _solver(self) -> gtsam.ISAM2:
-        return self.isam if self.fls is None else self.fls.getISAM2()
-
+    # -- results ------------------------------------------------------------------------------------------------
     def pose(self, key: int) -> gtsam.Pose3:
-        return (self.isam if self.fls is None else self.fls).calculateEstimatePose3(key)
+        return self.theta.atPose3(key).retract(self.delta[key])
 
     def vector(self, key: int) -> np.ndarray:
-        return (self.isam if self.fls is None else self.fls).calculateEstimateVector(key)
+        return np.asarray(self.theta.atVector(key), dtype=float) + self.delta[key]
+
+    def estimate(self) -> gtsam.Values:
+        """Estimates of the window's variables (the previous state one-step smoothed)."""
+        out = gtsam.Values()
+        for key in dict.fromkeys([*self.prev, *self._keys]):
+            if not self.theta.exists(key) or key not in self.delta:
+                continue
+            c = gtsam.Symbol(key).chr()
+            if c == _X_CHR:
+                out.insert(key, self.pose(key))
+            elif c == _V_CHR:
+                out.insert(key, self.vector(key))
+            else:
+                out.insert(key, self.theta.atOrientedPlane3(key).retract(self.delta[key]))
+        return out
+
+    def joint(self, keys: list[int]) -> np.ndarray:
+        """Joint marginal covariance of solved keys (not the previous state) in their tangent spaces."""
+        sl = [self._slices[k] for k in keys]
+        if len(sl) == 2 and sl[0].stop == sl[1].start:
+            s = slice(sl[0].start, sl[1].stop)
+            return self._cov[s, s].copy()
+        idx = np.concatenate([np.arange(x.start, x.stop) for x in sl])
+        return self._cov[np.ix_(idx, idx)].copy()
 
     def marginal(self, key: int) -> np.ndarray:
-        return np.asarray((self.isam if self.fls is None else self.fls).marginalCovariance(key))
+        s = self._slices[key]
+        return self._cov[s, s].copy()
+
+
+class _ISAM2Backend:
+    """Common accessors of the gtsam.ISAM2-based backends."""
+
+    isam: gtsam.ISAM2 | None = None
+    fls = None
+
+    def _solver(self) -> gtsam.ISAM2:
+        return self.isam
+
+    def pose(self, key: int) -> gtsam.Pose3:
+        return self._solver().calculateEstimatePose3(key)
+
+    def vector(self, key: int) -> np.ndarray:
+        return self._solver().calculateEstimateVector(key)
+
+    def estimate(self) -> gtsam.Values:
+        return self._solver().calculateEstimate()
+
+    def marginal(self, key: int) -> np.ndarray:
+        return np.asarray(self._solver().marginalCovariance(key))
 
     def joint(self, keys: list[int]) -> np.ndarray:
         return self._solver().jointMarginalCovariance(keys).fullMatrix()
+
+    def freeze(self, *keys: int) -> None:
+        pass
+
+
+class FullISAM2(_ISAM2Backend):
+    """One gtsam.ISAM2 over the whole history; past states held at their linearisation point (noRelinKeys)."""
+
+    def __init__(self, params: gtsam.ISAM2Params) -> None:
+        self.isam = gtsam.ISAM2(params)
+        self.frozen = gtsam.KeyList()
+
+    def update(self, g=None, values=None, stamps=None) -> None:
+        g = gtsam.NonlinearFactorGraph() if g is None else g
+        values = gtsam.Values() if values is None else values
+        self.isam.update(g, values, [], None, self.frozen)
+
+    def freeze(self, *keys: int) -> None:
+        for k in keys:
+            self.frozen.push_back(k)
+
+
+class LagSmoother(_ISAM2Backend):
+    """Fixed-lag smoothing on a plain gtsam.ISAM2 (module docstring, "lag"): timestamps as in
+    gtsam.IncrementalFixedLagSmoother (keys older than newest - lag are marginalised after the update that
+    makes them old); iSAM2's own ordering (the keys of the new factors eliminated last: chronological on the
+    chain, the oldest state a leaf)."""
+
+    def __init__(self, params: gtsam.ISAM2Params, lag_s: float) -> None:
+        params.findUnusedFactorSlots = True               # reuse the slots of marginalised factors
+        self.isam = gtsam.ISAM2(params)
+        self.lag_s = float(lag_s)
+        self.stamps: dict[int, float] = {}
+
+    def update(self, g=None, values=None, stamps=None) -> None:
+        g = gtsam.NonlinearFactorGraph() if g is None else g
+        values = gtsam.Values() if values is None else values
+        if stamps:
+            self.stamps.update({int(k): float(t) for k, t in stamps.items()})
+        now = max(self.stamps.values()) if self.stamps else 0.0
+        old = [k for k, t in self.stamps.items() if t < now - self.lag_s]
+        self.isam.update(g, values)
+        if old:
+            leaves = gtsam.KeyList()
+            for k in old:
+                leaves.push_back(k)
+                del self.stamps[k]
+            self.isam.marginalizeLeaves(leaves)
+
+
+class IFLSBackend(_ISAM2Backend):
+    """gtsam.IncrementalFixedLagSmoother (the reference of LagSmoother)."""
+
+    def __init__(self, params: gtsam.ISAM2Params, lag_s: float) -> None:
+        params.findUnusedFactorSlots = True
+        self.fls = gtsam.IncrementalFixedLagSmoother(float(lag_s), params)
+
+    def _solver(self) -> gtsam.ISAM2:
+        return self.fls.getISAM2()
+
+    def pose(self, key: int) -> gtsam.Pose3:
+        return self.fls.calculateEstimatePose3(key)
+
+    def vector(self, key: int) -> np.ndarray:
+        return self.fls.calculateEstimateVector(key)
+
+    def estimate(self) -> gtsam.Values:
+        return self.fls.calculateEstimate()
+
+    def marginal(self, key: int) -> np.ndarray:
+        return np.asarray(self.fls.marginalCovariance(key))
+
+    def update(self, g=None, values=None, stamps=None) -> None:
+        g = gtsam.NonlinearFactorGraph() if g is None else g
+        values = gtsam.Values() if values is None else values
+        self.fls.update(g, values, stamps or {})
+
+
+def make_backend(kind: str, graph_cfg, lag_s: float | None):
+    """A backend by name (BACKENDS); "lag" and "ifls" need lag_s."""
+    if kind == "window":
+        return WindowFilter(graph_cfg)
+    if kind == "isam2":
+        return FullISAM2(isam2_params(graph_cfg))
+    if kind in ("lag", "ifls"):
+        if lag_s is None:
+            raise ValueError(f"backend {kind!r} needs a lag")
+        return (LagSmoother if kind == "lag" else IFLSBackend)(isam2_params(graph_cfg), lag_s)
+    raise ValueError(f"unknown backend {kind!r} (one of {', '.join(BACKENDS)})")
+
+
+_Backend = WindowFilter | FullISAM2 | LagSmoother | IFLSBackend
 
 
 @dataclass
@@ -103,8 +376,8 @@ def _iterate(be: _Backend, k: int, lin: gtsam.Pose3, gcfg) -> tuple[gtsam.Pose3,
     est = be.pose(X(k))
     n_upd = 1
     thr = float(gcfg.relinearize_threshold)
-    while (n_upd <= gcfg.max_extra_updates and state_change(lin, est) >= gcfg.tolerance
-           and needs_relinearization(lin, est, thr)):
+    while (n_upd <= gcfg.max_extra_updates and needs_relinearization(lin, est, thr)
+           and state_change(lin, est) >= gcfg.tolerance):
         be.update()
         n_upd += 1
         lin = est                      # X(k) was relinearised at the previous estimate
@@ -114,22 +387,27 @@ def _iterate(be: _Backend, k: int, lin: gtsam.Pose3, gcfg) -> tuple[gtsam.Pose3,
 
 def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: float | None, name: str,
                     progress: ProgressCallback | None = None, keep_factors: bool = False,
-                    record_leaving: bool = False) -> IncrementalRun:
+                    record_leaving: bool = False, backend: str | None = None) -> IncrementalRun:
     """The loop; keep_factors also collects every factor, the filtered values and the assignments (for a batch
-    pass); without it the memory per epoch is a small record and the outputs (constant for the fixed lag)."""
+    pass); without it the memory per epoch is a small record and the outputs (constant for the fixed lag).
+    backend: one of BACKENDS (default "isam2" without a lag, "lag" with one); lag_s: the window (s) of the lag
+    backends, None for "window" / "isam2"."""
     t_start = time.perf_counter()
     gcfg = ctx.config.graph
     b = GraphBuilder(ctx)
-    be = _Backend(isam2_params(gcfg), lag_s)
+    kind = backend or ("isam2" if lag_s is None else "lag")
+    if kind in ("window", "isam2"):
+        lag_s = None
+    be = make_backend(kind, gcfg, lag_s)
     out = IncrementalRun(backend=be, builder=b)
     dw = IncrementalCounter(gcfg)                  # n_downweighted per epoch; a no-op without robust kernels
 
     def planes() -> gtsam.Values:
-        return (be.isam if be.fls is None else be.fls).calculateEstimate()
+        return be.estimate()
     if keep_factors:
         out.graph, out.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     window: deque[tuple[int, float]] = deque()
-    pose_prev = vel_prev = None
+    pose_prev = vel_prev = cov12 = None
     t_prev = 0.0
     stage = "start"
     for k, ep in enumerate(epochs):
@@ -142,7 +420,6 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
                 g = b.prior_factors()
             else:
                 dt = b.step_dt(t_prev, tk)
-                cov12 = be.joint([X(k - 1), V(k - 1)])
                 pose_p, vel_p, P_pred = b.predict(pose_prev, vel_prev, cov12, dt)
                 g = gtsam.NonlinearFactorGraph()
                 g.add(b.motion_factor(k, dt))
@@ -172,7 +449,8 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
             if not record_leaving:
                 dw.evaluate(k, est, planes)
             stage = "marginal"
-            t, th, C = pose_and_cov(est, be.marginal(X(k)))
+            cov12 = be.joint([X(k), V(k)])                     # also the next epoch's prediction input
+            t, th, C = pose_and_cov(est, cov12[0:6, 0:6])
             vel_prev = be.vector(V(k))
             pose_prev = est
             be.freeze(X(k), V(k))

@@ -57,7 +57,7 @@ def incremental_plane_diagnostics(run) -> dict:
     if be is None or builder is None or len(builder.planes) == 0:
         return {}
     try:
-        values = (be.isam if be.fls is None else be.fls).calculateEstimate()
+        values = be.estimate()
     except (RuntimeError, IndexError) as exc:
         log.debug("no plane estimate (%s)", exc)
         return {}
