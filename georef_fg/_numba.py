@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 from typing import Any, Callable
 
+import numpy as np
+
 try:  # pragma: no cover - depends on the environment
     if os.environ.get("GEOREF_FG_NO_NUMBA", "") not in ("", "0"):
         raise ImportError("disabled by GEOREF_FG_NO_NUMBA")
@@ -20,7 +22,7 @@ except ImportError:  # pragma: no cover
     _numba = None
     NUMBA_AVAILABLE = False
 
-__all__ = ["NUMBA_AVAILABLE", "njit", "use_kernels"]
+__all__ = ["NUMBA_AVAILABLE", "njit", "use_kernels", "kernel_array"]
 
 
 def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -36,3 +38,11 @@ def use_kernels(requested: bool | None) -> bool:
     if requested is None:
         return NUMBA_AVAILABLE
     return bool(requested) and NUMBA_AVAILABLE
+
+
+def kernel_array(a: Any, dtype: Any = np.float64) -> np.ndarray:
+    """`a` as a C-contiguous, writable array of `dtype`, the argument type the kernels are compiled for in their
+    warm-ups (a read-only or strided array would make numba compile another specialisation inside a timed
+    call); no copy when `a` already is one."""
+    out = np.ascontiguousarray(a, dtype=dtype)
+    return out if out.flags.writeable else out.copy()

@@ -360,7 +360,8 @@ class EpochCheckpoint:
         _atomic_write(path, data)
         chunks = self._chunks + [{"file": path.name, "start": a, "end": b,
                                   "sha256": hashlib.sha256(data).hexdigest()}]
-        runtime = self.runtime_before_s + (time.perf_counter() - self._t0)
+        # the estimator's run time so far, without the checkpoint writing (this one and the earlier ones)
+        runtime = self.runtime_before_s + (t0 - self._t0) - self.save_s
         manifest = {
             "format": MANIFEST_FORMAT, "format_version": FORMAT_VERSION, "estimator": self.name,
             "fingerprint": self.fingerprint, "fingerprint_parts": self.fingerprint_parts,

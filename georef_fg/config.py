@@ -71,8 +71,9 @@ class AssignmentConfig(_Frozen):
     dtm_gate_m: float = Field(0.5, gt=0)
     min_dtm_points_per_cell: int = Field(3, ge=1)
     # robust gates against clutter and model errors (issue 8; georef_fg/objectspace/robust_gates.py), opt-in:
-    # occluder test: per facade the wall is located from the back (this quantile of the distances towards the
-    # sensor) and points clearly in front of it (objects between sensor and wall) are dropped before the MAD test
+    # occluder test: per facade the wall is located from the back (at this quantile, at least the 2nd point, of
+    # the distances towards the sensor) and points clearly in front of it (objects between sensor and wall) are
+    # dropped before the MAD test
     occluder_test: bool = False
     occluder_quantile: float = Field(0.25, gt=0, lt=0.5)
     # facade consensus: per epoch a robust pose correction in which every facade counts as at most

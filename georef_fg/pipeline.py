@@ -326,7 +326,8 @@ def run_estimator(estimator: Estimator, epochs: Sequence[Epoch], ctx: Estimation
     """Run one estimator over the epochs; returns (result, wall time s including its assignment).
 
     With an epoch checkpoint in ctx.checkpoint that was resumed, the progress bar starts at its epoch and the
-    wall time includes the sessions before (the checkpoint's recorded run time)."""
+    wall time includes the sessions before (the checkpoint's recorded run time). The time spent writing epoch
+    checkpoints is not estimator time: it is left out (ck.save_s, reported as "checkpoint_s")."""
     ck = ctx.checkpoint
     with _progress_bar(progress, len(epochs), estimator.name) as bar:
         if ck is not None and ck.start:
@@ -335,7 +336,7 @@ def run_estimator(estimator: Estimator, epochs: Sequence[Epoch], ctx: Estimation
         result = estimator.run(epochs, ctx, progress=bar.update)
         wall = time.perf_counter() - t0
     if ck is not None:
-        wall += ck.runtime_before_s
+        wall += ck.runtime_before_s - ck.save_s
     return result, wall
 
 
@@ -902,7 +903,8 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
             log.error("%s failed: %s", name, failed[name], exc_info=not isinstance(e, GeorefError))
             summary["estimators"][name] = {"error": failed[name]}
             continue
-        resumed_at = {"resumed_from_epoch": 0 if ck is None else ck.start}
+        resumed_at = {"resumed_from_epoch": 0 if ck is None else ck.start,
+                      "checkpoint_s": 0.0 if ck is None else ck.save_s}   # not in runtime_s (run_estimator)
         smoothed = result.diagnostics.get("smoothed")
         if isinstance(smoothed, EstimationResult):   # the filter's assignments, smoothed poses; written first,
             summary["estimators"][name] = {}         # so that the filter's completion record implies both

@@ -130,6 +130,28 @@ def test_group_robust_slots_equals_group_robust():
             assert 0 < got[0].size < got[3]            # some points kept, some rejected
 
 
+def test_selection_median_equals_the_sorted_median():
+    """_median (quickselect) against the sorted definition 0.5 (x_((m-1)//2) + x_(m//2)): random, rounded (ties),
+    constant, sorted and reversed inputs of every size up to 80 and a few large ones."""
+    rng = np.random.default_rng(13)
+    n = 0
+    for m in list(range(1, 81)) + [255, 298, 1001]:
+        for kind in ("normal", "ties", "constant", "sorted", "reversed"):
+            x = rng.normal(size=m)
+            if kind == "ties":
+                x = np.round(x, 1)
+            elif kind == "constant":
+                x = np.full(m, 0.25)
+            elif kind == "sorted":
+                x = np.sort(x)
+            elif kind == "reversed":
+                x = np.sort(x)[::-1].copy()
+            xs = np.sort(x)
+            assert ak._median(x.copy(), m) == 0.5 * (xs[(m - 1) // 2] + xs[m // 2])
+            n += 1
+    assert n == 83 * 5
+
+
 def _regular_dtm():
     from georef_fg.objectspace.dtm import DTM
 
@@ -214,9 +236,12 @@ def test_fused_kernels_are_not_recompiled_in_assign(scene):
     pw = near_facade_points(model, rng, n=40)
     asg = PlaneAssigner(model, dtm, AssignmentConfig(), MeasurementNoise(), kernels=True)
     truth = Pose(np.array([17.0, 3.0, 1.6]), np.array([0.01, -0.02, 0.3]))
-    for cov in (None, np.eye(6) * 1e-3):
-        asg.assign((pw - truth.t) @ truth.R, truth, cov)
-    assert [len(f.signatures) for f in fns] == before == [1, 1, 1]
+    pb = (pw - truth.t) @ truth.R
+    ro = pb.copy()
+    ro.flags.writeable = False                    # a read-only input (e.g. a memory-mapped scan) ...
+    for points, cov in ((pb, None), (ro, np.eye(6) * 1e-3), (np.asfortranarray(pb), np.eye(6) * 1e-3)):
+        assert asg.assign(points, truth, cov).n_points > 50
+    assert [len(f.signatures) for f in fns] == before == [1, 1, 1]   # ... is copied, not compiled for
 
 
 def _canyon_epochs(n_epochs: int, seed: int):

@@ -242,7 +242,7 @@ def _strip(o):
     if isinstance(o, dict):
         return {k: _strip(v) for k, v in o.items() if k not in {
             "runtime_s", "estimator_runtime_s", "realtime_factor", "degeneracy_s", "preprocess_s",
-            "resumed_from_epoch", "reference"}}
+            "resumed_from_epoch", "checkpoint_s", "reference"}}
     if isinstance(o, list):
         return [_strip(v) for v in o]
     return o

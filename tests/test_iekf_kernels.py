@@ -5,6 +5,7 @@ pose information outliers, empty epochs, a P^- that is not positive definite, a 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -105,9 +106,9 @@ def _assert_same_run(r0, r1, pos_tol=1e-9):
 @pytest.mark.parametrize("gate", [None, 5.0])
 def test_fused_epoch_equals_numpy_path_with_gates_outliers_and_empty_epochs(gate):
     """Whole runs, numpy path vs fused kernel: point outliers (30 cm off wall_w, gated once the pose has
-    settled; a 5-sigma gate), pose information with a 50 m position outlier and a 40 deg orientation outlier (each gated as a
-    block) and one with both (the whole observation dropped), epochs without points (pose information only:
-    one linear update), an epoch without points and pose information (pure prediction)."""
+    settled; a 5-sigma gate), pose information with a 50 m position outlier and a 40 deg orientation outlier
+    (each gated as a block) and one with both (the whole observation dropped), epochs without points (pose
+    information only: one linear update), an epoch without points and pose information (pure prediction)."""
     rng = np.random.default_rng(21)
     dt, K = 0.05, 30
     tr = cv_truth(K, dt)
@@ -195,7 +196,17 @@ def test_fixed_epoch_is_not_recompiled_in_a_run():
     rng = np.random.default_rng(2)
     tr = cv_truth(6, 0.1)
     eps = make_epochs(tr, 0.1, rng, n_per_plane=10, pose_sigma=(0.1, 0.01), empty=(3,))
-    IEKF(kernels=True).run(eps, ctx_for(EstimationConfig(), NearestPlaneAssigner(), truth_initial(tr), 0.1))
+
+    class ReadOnly(NearestPlaneAssigner):          # an assigner handing out read-only / strided arrays
+        def assign(self, points_b, pose, pose_cov):
+            a = super().assign(points_b, pose, pose_cov)
+            for v in (a.points_b, a.normals, a.offsets, a.sigma_m):
+                v.flags.writeable = False
+            return replace(a, normals=np.asfortranarray(a.normals))
+
+    for asg in (NearestPlaneAssigner(), ReadOnly()):
+        res = IEKF(kernels=True).run(eps, ctx_for(EstimationConfig(), asg, truth_initial(tr), 0.1))
+        assert res.n_points.max() == 50            # 5 planes x 10 points
     assert len(ik.fixed_epoch.signatures) == n0 == 1
 
 

@@ -33,7 +33,7 @@ ESTIMATORS = "lkf,iekf,isam2"
 SEED = 20201
 #: summary keys that are wall times (or derived from them) or say where a run resumed: everything else must match
 TIMING_KEYS = frozenset({"runtime_s", "estimator_runtime_s", "realtime_factor", "degeneracy_s", "preprocess_s",
-                         "smoothing_s", "filter_runtime_s", "resumed_from_epoch"})
+                         "smoothing_s", "filter_runtime_s", "resumed_from_epoch", "checkpoint_s"})
 
 pytestmark = pytest.mark.slow
 

@@ -56,6 +56,21 @@ def test_occluder_mask_keeps_behind_and_generalisation():
         assert not occluder_mask(np.full(4, other), s, srot, q, n, 1, 0.25, ALLOW, MADK, min_points=1).any()
 
 
+def test_occluder_small_wall_behind_a_sign_and_a_stray_point():
+    """A small transverse wall: 2 wall points and 6 points of a sign 0.2 m in front -- the back anchor is the
+    2nd point (k = max(2, ceil(0.25 * 8))), the wall, so the 6 are occluders; the median/MAD test alone keeps
+    the sign and drops the wall. One stray point 0.5 m behind 10 wall points (quantile 0.1: the anchor is the
+    2nd point, a wall point) does not turn the wall into occluders."""
+    q25 = AssignmentConfig().occluder_quantile
+    h = np.array([0.01, 0.02, 0.2, 0.2, 0.2, 0.21, 0.21, 0.21])
+    lab, s, srot, q, n = _one_plane(h)
+    assert occluder_mask(lab, s, srot, q, n, 1, q25, ALLOW, MADK).tolist() == [0, 0] + [1] * 6
+    assert robust_inliers(s, lab, 1, MADK).tolist() == [0, 0] + [1] * 6
+    h = np.concatenate([[-0.5], np.random.default_rng(3).normal(0, 0.01, 10)])
+    lab, s, srot, q, n = _one_plane(h)
+    assert not occluder_mask(lab, s, srot, q, n, 1, 0.1, ALLOW, MADK).any()
+
+
 def test_occluder_threshold_closed_form():
     """Wall points exactly at 0 (MAD 0, floor 1 cm): the threshold is max(3 * 1 cm, allowance) = 15 cm; with
     sigma_rot = 10 cm it is 3 * 10 cm = 30 cm."""

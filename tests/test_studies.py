@@ -232,7 +232,10 @@ def test_dataset_keys_follow_what_the_simulation_depends_on(tmp_path):
         assert base["sim_key"] == tight["sim_key"] and base["base_key"] == tight["base_key"]
         assert wide["base_key"] == base["base_key"] and wide["sim_key"] != base["sim_key"]
         assert wet["base_key"] != base["base_key"]
+        assert wet["base_doc"]["simulation"]["world"]["effects"]["facade_offset_sigma_m"] == 0.1
         assert wet["base_doc"]["estimation"] == base["base_doc"]["estimation"]   # no estimation override
+        assert wide["base_doc"] == base["base_doc"]                               # same simulated scans ...
+        assert wide["sim_doc"]["simulation"]["poses"]["artificial"]["sigma_position_m"] == 2.0   # ... new poses
     assert len({by[("base", r)]["sim_key"] for r in range(3)}) == 3
     full = load_study(_write(tmp_path, text.replace("epochs = 8\n", 'epochs = 8\nrealise = "full"\n')))
     ft = {(t["variant"], t["realisation"]): t for t in make_tasks(full, tmp_path / "out2")}

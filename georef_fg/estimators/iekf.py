@@ -37,7 +37,7 @@ from georef_fg.conventions import FloatArray, Pose, euler_rate_jacobians, euler_
 from georef_fg.errors import ConfigError, EstimationError
 from georef_fg.estimators.base import (Assignment, Epoch, EstimationContext, EstimationResult, PoseObservation,
                                        ProgressCallback)
-from georef_fg._numba import use_kernels
+from georef_fg._numba import kernel_array, use_kernels
 from georef_fg.estimators import iekf_kernels as _k
 from georef_fg.estimators.state import (KINEMATIC_DIM, PLANE_DIM, StateLayout, SystemModel, effective_dt, grow,
                                         initial_covariance, initial_state, wrap_fast)
@@ -451,14 +451,13 @@ class _Run:
             z_t = z_th = _ZERO3
             s_t = s_th = 1.0
         else:
-            z_t = np.ascontiguousarray(obs.t, dtype=np.float64)
-            z_th = np.ascontiguousarray(obs.theta, dtype=np.float64)
+            z_t, z_th = kernel_array(obs.t), kernel_array(obs.theta)
             s_t, s_th = float(obs.sigma_position_m), float(obs.sigma_orientation_rad)
         x, P, J, used, iters, n_kept, n_used, pose_gated, status, idle = _k.fixed_epoch(
-            np.ascontiguousarray(asg.points_b, dtype=np.float64), np.ascontiguousarray(asg.normals, dtype=np.float64),
-            np.ascontiguousarray(asg.offsets, dtype=np.float64), np.ascontiguousarray(asg.sigma_m, dtype=np.float64),
-            np.ascontiguousarray(asg.plane_index, dtype=np.int64), asg.n_planes, self.x, self.P, obs is not None,
-            z_t, z_th, s_t, s_th, -1.0 if self.gate_k is None else float(self.gate_k), self.max_iter, self.tol)
+            kernel_array(asg.points_b), kernel_array(asg.normals), kernel_array(asg.offsets),
+            kernel_array(asg.sigma_m), kernel_array(asg.plane_index, np.int64), asg.n_planes, kernel_array(self.x),
+            kernel_array(self.P), obs is not None, z_t, z_th, s_t, s_th,
+            -1.0 if self.gate_k is None else float(self.gate_k), self.max_iter, self.tol)
         info["pose_gated"] = pose_gated
         if idle:                                   # no rows and no pose information: the prediction stands
             return
@@ -739,7 +738,7 @@ class IEKF:
                 ck.save(k + 1, out, run.get_state())
             if progress is not None:
                 progress(1)
-        runtime = time.perf_counter() - start
+        runtime = time.perf_counter() - start - getattr(ck, "save_s", 0.0)   # checkpoint writes: not estimator time
         est, sig = run.planes()
         diagnostics = {
             "constraint_active": active,

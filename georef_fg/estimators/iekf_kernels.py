@@ -32,7 +32,8 @@ _TWO_PI = 2.0 * math.pi
 def fixed_normal_equations(np9w: np.ndarray, nw: np.ndarray, offw: np.ndarray, t: np.ndarray, M9: np.ndarray
                            ) -> np.ndarray:
     """JJ7 (7,7) = E^T E with E (N,7) = _FixedRows.whitened(t, M9): np9w (N,9) = whitened n (x) p_b rows,
-    nw (N,>=3) whitened normals in its first three columns (the _FixedRows.E buffer), offw (N,) whitened offsets (m), t (3,) m, M9 (9,4) = iekf.rotation_jacobian9."""
+    nw (N,>=3) whitened normals in its first three columns (the _FixedRows.E buffer), offw (N,) whitened
+    offsets (m), t (3,) m, M9 (9,4) = iekf.rotation_jacobian9."""
     N = np9w.shape[0]
     JJ = np.zeros((7, 7))
     e = np.empty(7)
@@ -206,9 +207,9 @@ def fixed_epoch(pb: np.ndarray, nrm: np.ndarray, off: np.ndarray, sigma: np.ndar
     """One IEKF measurement update on fixed planes, state without constraint planes (u = x_minus.size).
 
     pb (N,3) body points m, nrm (N,3) world unit normals, off (N,) plane offsets m, sigma (N,) point sigmas m,
-    pidx (N,) int64 plane of each point in [0, n_planes); x_minus (u,), P_minus (u,u) the prediction; the pose information z = [z_t, z_th] (m, rad) with sigmas
-    sigma_pos m, sigma_ori rad if has_obs; gate_k > 0: the innovation gates of iekf._Run._gate_pose / _gate
-    at x^- (<= 0: none); max_iter, tol as IEKFConfig.
+    pidx (N,) int64 plane of each point in [0, n_planes); x_minus (u,), P_minus (u,u) the prediction; the pose
+    information z = [z_t, z_th] (m, rad) with sigmas sigma_pos m, sigma_ori rad if has_obs; gate_k > 0: the
+    innovation gates of iekf._Run._gate_pose / _gate at x^- (<= 0: none); max_iter, tol as IEKFConfig.
 
     Returns (x+ (u,), P+ (u,u), J (6,6) the information of the last iteration, used (n_planes,) bool the
     planes with a point not gated, iterations, points not gated, planes used, pose blocks gated (0-2), status

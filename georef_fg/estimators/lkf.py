@@ -93,7 +93,7 @@ class LKF:
                 ck.save(k + 1, out, {"x": x, "P": P, "t_prev": t_prev})
             if progress is not None:
                 progress(1)
-        runtime = time.perf_counter() - start
+        runtime = time.perf_counter() - start - getattr(ck, "save_s", 0.0)   # checkpoint writes: not estimator time
         log.debug("lkf: %d epochs, %d with pose information, %.3f s", K, int(used.sum()), runtime)
         zeros = np.zeros(K, dtype=int)
         return EstimationResult(

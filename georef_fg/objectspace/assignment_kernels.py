@@ -13,7 +13,7 @@ import threading
 
 import numpy as np
 
-from georef_fg._numba import njit
+from georef_fg._numba import kernel_array, njit
 
 __all__ = ["sigma_rows", "model_stage", "robust_contiguous", "grid_nearest", "ambiguous", "inside_general",
            "surface_outliers", "group_robust", "dtm_locate", "dtm_gate", "fused_front", "fused_model_dtm",
@@ -682,18 +682,57 @@ def fused_model_dtm(Pw: np.ndarray, Q: np.ndarray, fi: np.ndarray, normals: np.n
 
 
 @njit
-def _sort_small(b: np.ndarray, m: int) -> None:
-    """Sort b[:m] in place (insertion sort for small m, else the library sort)."""
-    if m > 24:
-        b[:m].sort()
-        return
-    for i in range(1, m):
+def _kth(b: np.ndarray, lo: int, hi: int, k: int) -> float:
+    """The value of rank k (0-based) among b[lo:hi], which is reordered (quickselect: Hoare partition around
+    a median-of-3 pivot, insertion sort below 17 elements). Exact: the same value sorting would give."""
+    while hi - lo > 16:
+        mid = (lo + hi - 1) // 2
+        a0, a1, a2 = b[lo], b[mid], b[hi - 1]
+        if a0 > a1:
+            a0, a1 = a1, a0
+        if a1 > a2:
+            a1 = a2
+        if a0 > a1:
+            a1 = a0
+        p = a1
+        i, j = lo, hi - 1
+        while i <= j:
+            while b[i] < p:
+                i += 1
+            while b[j] > p:
+                j -= 1
+            if i <= j:
+                b[i], b[j] = b[j], b[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j + 1
+        elif k >= i:
+            lo = i
+        else:
+            return b[k]
+    for i in range(lo + 1, hi):
         x = b[i]
         j = i - 1
-        while j >= 0 and b[j] > x:
+        while j >= lo and b[j] > x:
             b[j + 1] = b[j]
             j -= 1
         b[j + 1] = x
+    return b[k]
+
+
+@njit
+def _median(b: np.ndarray, m: int) -> float:
+    """Median of b[:m] (reordered), 0.5 (b_(m-1)//2 + b_m//2) of the sorted values as _median_sorted."""
+    lo = (m - 1) // 2
+    v = _kth(b, 0, m, lo)
+    if m % 2 == 1:
+        return v                                     # = 0.5 * (v + v) exactly
+    w = b[lo + 1]                                    # the next rank: the smallest above position lo
+    for j in range(lo + 2, m):
+        if b[j] < w:
+            w = b[j]
+    return 0.5 * (v + w)
 
 
 @njit
@@ -702,7 +741,7 @@ def group_robust_slots(label: np.ndarray, s_all: np.ndarray, srot_all: np.ndarra
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """group_robust (same result) without sorting the points: the distinct labels are found through `slot`
     (an int64 array over all labels, -1 everywhere, restored before returning), sorted, and the points placed
-    into their groups in input order (a counting sort, stable); medians by sorting each group's values."""
+    into their groups in input order (a counting sort, stable); medians by selection (_median)."""
     M = label.size
     n_sel = 0
     G = 0
@@ -752,14 +791,12 @@ def group_robust_slots(label: np.ndarray, s_all: np.ndarray, srot_all: np.ndarra
         a0 = first[r]
         for j in range(m):
             buf[j] = s_all[sel[a0 + j]]
-        _sort_small(buf, m)
-        med = 0.5 * (buf[(m - 1) // 2] + buf[m // 2])
+        med = _median(buf, m)
         for j in range(m):
             dv = abs(s_all[sel[a0 + j]] - med)
             dev[a0 + j] = dv
             buf[j] = dv
-        _sort_small(buf, m)
-        scale = mad_to_sigma * (0.5 * (buf[(m - 1) // 2] + buf[m // 2]))
+        scale = mad_to_sigma * _median(buf, m)
         if scale < floor_m:
             scale = floor_m
         for j in range(m):
@@ -991,13 +1028,13 @@ class FusedAssigner:
 
     def _assign(self, P: np.ndarray, N: int, n_nonfinite: int, pose, C: np.ndarray | None, E: np.ndarray):
         a = self.a
-        P = np.ascontiguousarray(P, dtype=np.float64)
-        Q, Pw, fi, o3d = fused_front(P, np.ascontiguousarray(pose.theta, dtype=np.float64),
-                                     np.ascontiguousarray(pose.t, dtype=np.float64), *self._front_args)
+        P = kernel_array(P)
+        Q, Pw, fi, o3d = fused_front(P, kernel_array(pose.theta), kernel_array(pose.t), *self._front_args)
         if o3d.size:
             fi[o3d] = self._grid._open3d_nearest(np.take(Pw, o3d, axis=0))
         has_cov = C is not None
-        Cc = C if has_cov else self._eye6
+        Cc = kernel_array(C) if has_cov else self._eye6
+        E = kernel_array(E)
         label, s_all, srot_all, rest, cid, uns, n_gate, n_poly, n_amb = fused_model_dtm(
             Pw, Q, fi, self._normals, self._d, Cc, E, has_cov, *self._model_args, *self._amb_args, *self._dtm_args)
         if uns.size:

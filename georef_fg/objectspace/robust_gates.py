@@ -10,11 +10,13 @@ Frames and units as in `objectspace.assignment`: world = local ENU (m), pose cov
    sensor is on the normal's side of the plane: -sign(n . (p_w - t))), are a mixture of the wall (h ~ its
    generalisation offset, +-15 cm) and occluders at h = wall + 0.2 .. 1 m. The median of a plane is inside the
    occluders once they are half of its points (and the MAD test then keeps the occluders and drops the wall);
-   instead the wall is located from the BACK: the occluder_quantile (25 %) quantile q of h, the points with
+   instead the wall is located from the BACK: the k-th point from the back, q, k = max(2, ceil(occluder_quantile
+   * n)) (occluder_quantile 25 %: n = 8 points -> the 2nd, 40 -> the 10th), the points with
    h <= q + generalisation_allowance_m form the back cluster, its median m_b and robust scale
    sc = max(1.4826 MAD_b, MAD_SCALE_FLOOR_M, sigma_rot_i) (as step 4 of the assigner); a point with
    h > m_b + max(mad_k * sc, generalisation_allowance_m) is an occluder. Works while the wall keeps at least
-   occluder_quantile of the plane's points. Points behind are left to the median/MAD test (run afterwards).
+   k of the plane's points (a small transverse wall behind a sign: 2 wall points among 8). Points behind are
+   left to the median/MAD test (run afterwards).
 2. **Facade consensus** (`AssignmentConfig.facade_consensus`; `ConsensusAssigner` wraps an assigner). A
    facade that is wrong in the model (moved, tilted) or whose points are clutter that the occluder test could
    not tell (an object covering the whole visible part of a small wall) is internally consistent: the
@@ -55,6 +57,9 @@ __all__ = ["occluder_mask", "ConsensusAssigner", "ConsensusStats", "facade_conse
 MAD_TO_SIGMA = 1.4826
 #: smallest robust scale (m) of the occluder and consensus tests (as assignment.MAD_SCALE_FLOOR_M)
 SCALE_FLOOR_M = 0.01
+#: the occluder test's back anchor is at least the 2nd point from the back: one stray point behind a wall
+#: (through a window) cannot make the wall points occluders
+OCCLUDER_MIN_BACK = 2
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -108,7 +113,9 @@ def occluder_mask(label: np.ndarray, s: FloatArray, srot: FloatArray, q: FloatAr
     G = int(grp[-1]) + 1
     counts = np.bincount(grp, minlength=G)
     starts = np.flatnonzero(new)
-    qh = h[starts + np.floor(quantile * (counts - 1)).astype(np.int64)]
+    # the back anchor: the k-th nearest-to-the-back point, k = max(OCCLUDER_MIN_BACK, ceil(quantile * n))
+    kth = np.maximum(np.minimum(OCCLUDER_MIN_BACK, counts), np.ceil(quantile * counts).astype(np.int64))
+    qh = h[starts + kth - 1]
     back = h <= qh[grp] + allowance_m
     gb = np.where(back, grp, G)                         # G: a dummy group for the others
     mb = _grouped_median(h, gb, G + 1)[:G]

@@ -23,7 +23,8 @@ from georef_fg.conventions import FloatArray, Plane, Pose
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult
 from georef_fg.estimators.graph import factors as fac
 from georef_fg.estimators.graph.keys import PlaneKeys, V, X, key_name
-from georef_fg.estimators.graph.tangent import euler_from_matrix, euler_from_tangent_jacobian, tangent_cov_to_euler
+from georef_fg.estimators.graph import factor_kernels as _fk
+from georef_fg.estimators.graph.tangent import euler_from_matrix
 from georef_fg.estimators.state import StateLayout, effective_dt, process_noise
 
 log = logging.getLogger(__name__)
@@ -78,6 +79,7 @@ class GraphBuilder:
         self._process = cfg.process
         self._Q: dict[float, FloatArray] = {}
         self._motion_parts: dict[float, tuple] = {}
+        self._F: dict[float, FloatArray] = {}
         self.Q = self.process_noise(self.dt)
         self.P0 = fac.initial_covariance(cfg.initial)
         self.kernel = cfg.graph.robust_kernel
@@ -136,15 +138,16 @@ class GraphBuilder:
         """x^- = F x, P^- = F P F^T + Q with P the joint (X, V) marginal mapped to [t, theta, v_t, v_theta];
         returns (pose^-, velocity^-, P^- (12,12) Euler)."""
         dt = self.dt if dt is None else dt
-        R = pose.rotation().matrix()
-        th = np.array(euler_from_matrix(R))
+        t, th, J = _fk.pose_euler_jacobian(pose.matrix())
         v = np.asarray(vel, dtype=float)
-        pose_p = fac.pose_from_euler(pose.translation() + dt * v[0:3], th + dt * v[3:6])
+        pose_p = fac.pose_from_euler(t + dt * v[0:3], th + dt * v[3:6])
         vel_p = v.copy()
         if cov12_tangent is None:
             return pose_p, vel_p, self.P0.copy()
-        T = fac.transition_matrix(dt)                  # F J: the tangent -> Euler map, then the transition
-        J = euler_from_tangent_jacobian(R, th)
+        T = self._F.get(dt)
+        if T is None:
+            T = self._F[dt] = fac.transition_matrix(dt)
+        T = T.copy()                                   # F J: the tangent -> Euler map, then the transition
         T[0:6, 0:6] = J
         Pp = T @ np.asarray(cov12_tangent, dtype=float) @ T.T + self.process_noise(dt)
         return pose_p, vel_p, 0.5 * (Pp + Pp.T)
@@ -229,10 +232,11 @@ def _t_theta(pose: gtsam.Pose3) -> tuple[FloatArray, FloatArray]:
 
 def pose_and_cov(pose: gtsam.Pose3, cov_tangent: FloatArray | None) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Pose3 + tangent marginal -> (t (3,), theta (3,), 6x6 covariance [t, theta]); NaN covariance if None."""
-    t, th = _t_theta(pose)
+    t, th, J = _fk.pose_euler_jacobian(pose.matrix())
     if cov_tangent is None:
         return t, th, np.full((6, 6), np.nan)
-    return t, th, tangent_cov_to_euler(np.asarray(cov_tangent), pose.rotation().matrix())
+    C = J @ np.asarray(cov_tangent, dtype=float) @ J.T           # tangent.tangent_cov_to_euler
+    return t, th, 0.5 * (C + C.T)
 
 
 def make_result(name: str, records: list[EpochRecord], t: list, th: list, cov: list, iterations: list,

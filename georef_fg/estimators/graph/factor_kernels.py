@@ -5,6 +5,10 @@
 - :func:`constant_velocity_rows`, :func:`euler_prior_rows`, :func:`point_plane_group_rows`: residual and
   Jacobian blocks of the constant-velocity, Euler pose-prior and compressed point-group factors from the 4x4
   pose matrices (the factors' numpy callbacks are the references).
+- :func:`gram_root`: upper-triangular R with R^T R = A^T A (Cholesky of the Gram matrix, zero pivots give zero
+  rows, which are dropped): the compression of a point group to its sufficient statistics.
+- :func:`pose_euler_jacobian`: (t, theta, J) of a 4x4 pose matrix, J = tangent.euler_from_tangent_jacobian
+  (the covariance maps of the incremental loop).
 - :func:`spd_solve`, :func:`schur_solve`: x = G^-1 g and G^-1 of a small symmetric positive definite matrix by
   Cholesky, the latter with the first p variables marginalised (Schur complement: the window filter's dense
   step, graph.incremental.WindowFilter), with the index of the first pivot that fails. Written out rather
@@ -24,7 +28,8 @@ from georef_fg._numba import njit, use_kernels
 
 __all__ = ["sufficient_matrix", "sufficient_matrix_kernel", "sufficient_matrix_numpy", "spd_solve",
            "spd_solve_kernel", "schur_solve", "schur_solve_kernel", "PIVOT_TOLERANCE", "constant_velocity_rows", "euler_prior_rows",
-           "point_plane_group_rows"]
+           "point_plane_group_rows", "pose_euler_jacobian", "gram_root", "gram_root_kernel",
+           "GRAM_TOLERANCE"]
 
 
 @njit
@@ -380,3 +385,83 @@ def point_plane_group_rows(M: np.ndarray, L9: np.ndarray, L3: np.ndarray, c: np.
         for a in range(3):
             H[i, 3 + a] = L3[i, 0] * M[0, a] + L3[i, 1] * M[1, a] + L3[i, 2] * M[2, a]
     return e, H
+
+
+@njit
+def pose_euler_jacobian(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t (3,), theta (3,), J (6,6)) of a 4x4 pose matrix: J = [[0, R], [E(theta)^-1 R, 0]], the map from the
+    Pose3 tangent [omega, v] to [t, theta] (tangent.euler_from_tangent_jacobian)."""
+    o, p, k = _euler(M)
+    t = np.empty(3)
+    th = np.empty(3)
+    for i in range(3):
+        t[i] = M[i, 3]
+    th[0], th[1], th[2] = o, p, k
+    J = np.zeros((6, 6))
+    for r in range(3):
+        for c in range(3):
+            J[r, 3 + c] = M[r, c]
+    _rate_block(M, p, k, 1.0, J, 3, 0)
+    return t, th, J
+
+
+#: gram_root: a pivot <= GRAM_TOLERANCE * (its diagonal entry of A^T A) is zero (that row is dropped)
+GRAM_TOLERANCE = 1e-14
+
+
+@njit
+def gram_root_kernel(G: np.ndarray, tol: float) -> np.ndarray:
+    """Rows (r, n) of the upper Cholesky factor of the PSD matrix G (n, n), rows of zero pivots dropped:
+    R^T R = G (up to rounding; a zero pivot's column of the Schur complement is zero for a PSD G)."""
+    n = G.shape[0]
+    R = np.zeros((n, n))
+    keep = np.zeros(n, dtype=np.bool_)
+    for j in range(n):
+        s = G[j, j]
+        for i in range(j):
+            s -= R[i, j] * R[i, j]
+        if not (s > tol * G[j, j]) or s <= 0.0:
+            continue
+        d = np.sqrt(s)
+        R[j, j] = d
+        keep[j] = True
+        for c in range(j + 1, n):
+            t = G[j, c]
+            for i in range(j):
+                t -= R[i, j] * R[i, c]
+            R[j, c] = t / d
+    r = 0
+    for j in range(n):
+        if keep[j]:
+            r += 1
+    out = np.empty((r, n))
+    q = 0
+    for j in range(n):
+        if keep[j]:
+            for c in range(n):
+                out[q, c] = R[j, c]
+            q += 1
+    return out
+
+
+def gram_root_numpy(G: np.ndarray, tol: float) -> np.ndarray:
+    """The numpy reference of gram_root_kernel."""
+    n = G.shape[0]
+    R = np.zeros((n, n))
+    keep = np.zeros(n, dtype=bool)
+    for j in range(n):
+        s = G[j, j] - R[:j, j] @ R[:j, j]
+        if not (s > tol * G[j, j]) or s <= 0.0:
+            continue
+        R[j, j] = np.sqrt(s)
+        keep[j] = True
+        R[j, j + 1:] = (G[j, j + 1:] - R[:j, j] @ R[:j, j + 1:]) / R[j, j]
+    return R[keep]
+
+
+def gram_root(A: np.ndarray, kernels: bool | None = None, tol: float = GRAM_TOLERANCE) -> np.ndarray:
+    """Rows (r, n), r <= n, with |R x|^2 = |A x|^2 for all x (A (N, n)): Cholesky of A^T A."""
+    G = np.ascontiguousarray(A.T @ A)
+    if use_kernels(kernels):
+        return gram_root_kernel(G, float(tol))
+    return gram_root_numpy(G, float(tol))

@@ -288,16 +288,18 @@ def _qr_r(A: FloatArray) -> FloatArray:
 
 def point_plane_sufficient_rows(points_b: FloatArray, normals: FloatArray, offsets: FloatArray,
                                 sigma_m: FloatArray) -> FloatArray:
-    """[L | c] (r, 13), r = min(N, 13), upper triangular, with
+    """[L | c] (r, 13), r <= 13, upper triangular, with
 
         sum_i ((n_i . (R p_i + t) - d_i) / sigma_i)^2 = |L v - c|^2 for every pose,  v = [vec(R), t] (12,)
 
     (vec column-major: n . R p = sum_j p_j n . R e_j). Rows a_i = [p_i0 n_i, p_i1 n_i, p_i2 n_i, n_i, d_i] / sigma_i
-    are reduced by an orthogonal transformation (QR of the (N, 13) matrix), so the cost, its gradient and its
-    Gauss-Newton Hessian are those of the N rows (also rank-deficient groups: r rows, some ~0); the last column
-    carries the part of d that no pose can explain (a constant row of the residual, zero Jacobian)."""
+    are reduced to the Cholesky factor of their Gram matrix (factor_kernels.gram_root: |[L|c] x|^2 = |A x|^2 for
+    every x; rows of zero pivots dropped, so rank-deficient groups give fewer rows), so the cost, its gradient and
+    its Gauss-Newton Hessian are those of the N rows - exactly what gtsam's Cholesky elimination forms from them
+    (A^T A). The last column carries the part of d that no pose can explain (a constant row, zero Jacobian).
+    :func:`_qr_r` (QR of the N rows) gives the same rows up to signs; tests compare both."""
     A = _fk.sufficient_matrix(points_b, normals, offsets, 1.0 / np.asarray(sigma_m, dtype=float))
-    return _qr_r(A)
+    return _fk.gram_root(A)
 
 
 def _point_plane_group_error(L9: FloatArray, L3: FloatArray, c: FloatArray, key: int,
@@ -320,14 +322,14 @@ def _point_plane_group_error(L9: FloatArray, L3: FloatArray, c: FloatArray, key:
 
 
 def coplanarity_sufficient_rows(points_b: FloatArray, sigma_m: FloatArray) -> FloatArray:
-    """S (r, 4), r = min(N, 4), upper triangular, with sum_i ((n . (R p_i + t) + g) / sigma_i)^2 = |S z|^2,
-    z = [R^T n, n . t + g] (4,): e_i = [p_i, 1] . z / sigma_i, reduced by QR (see point_plane_sufficient_rows)."""
+    """S (r, 4), r <= 4, upper triangular, with sum_i ((n . (R p_i + t) + g) / sigma_i)^2 = |S z|^2,
+    z = [R^T n, n . t + g] (4,): e_i = [p_i, 1] . z / sigma_i, reduced as in point_plane_sufficient_rows."""
     pb = np.asarray(points_b, dtype=float)
     w = 1.0 / np.asarray(sigma_m, dtype=float)
     A = np.empty((pb.shape[0], 4))
     A[:, 0:3] = pb * w[:, None]
     A[:, 3] = w
-    return _qr_r(A)
+    return _fk.gram_root(A)
 
 
 def _coplanarity_group_error(S: FloatArray, kx: int, kp: int, this, values: gtsam.Values, H) -> FloatArray:

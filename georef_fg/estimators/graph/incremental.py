@@ -64,13 +64,16 @@ class WindowFilter:
     """The filter's window: previous state (held), newest state, constraint planes; older information as one
     marginal factor on the previous state and the planes. See the module docstring ("window").
 
-    Per update: relinearise (iSAM2's rules), linearise the factors whose variables moved (gtsam, cached
-    otherwise), assemble their Hessian (gtsam GaussianFactorGraph.hessian) plus the marginal prior, eliminate the
-    previous state (Schur complement) and solve (factor_kernels.schur_solve, Cholesky; a zero pivot raises
-    gtsam's "Indeterminant linear system ... near variable" error for that variable). The Schur complement is
-    the marginal information of (X(k), V(k), planes) at their linearisation points: its inverse is the joint
-    covariance, and at :meth:`freeze` it becomes the prior of the next epoch (those linearisation points fixed
-    from then on, as gtsam.ISAM2.marginalizeLeaves fixes the variables of a marginal factor).
+    Per update: relinearise (iSAM2's rules), linearise the epoch's factors (gtsam, one pass), assemble their
+    Hessian (gtsam GaussianFactorGraph.hessian) plus the marginal prior, eliminate the previous state (Schur
+    complement) and solve (factor_kernels.schur_solve, Cholesky; a zero pivot raises gtsam's "Indeterminant
+    linear system ... near variable" error for that variable). The Schur complement is the marginal
+    information of (X(k), V(k), planes) at their linearisation points: its inverse is the joint covariance, and
+    at :meth:`freeze` it becomes the prior of the next epoch (those linearisation points fixed from then on, as
+    gtsam.ISAM2.marginalizeLeaves fixes the variables of a marginal factor).
+
+    Variable order of the dense system: the prior's keys (previous state first, then the planes it holds), then
+    the new keys in the order they were added. The prior is stored in that order, so it is added as one block.
     """
 
     isam = None
@@ -87,85 +90,79 @@ class WindowFilter:
         self.fixed: set[int] = set()                # never relinearised (previous state, planes in the prior)
         self.prev: list[int] = []                   # the previous state's keys (eliminated first)
         self._prior: tuple[list[int], np.ndarray, np.ndarray] | None = None   # keys, information, vector
-        self._entries: list[list] = []              # [nonlinear factor, keys, cached linear factor or None]
-        self._keys: list[int] = []                  # the solved (not eliminated) keys, in the solution's order
-        self._slices: dict[int, slice] = {}         # their blocks in the solution
-        self._cov: np.ndarray | None = None
+        self._graph = gtsam.NonlinearFactorGraph()  # the epoch's factors
+        self._present: set[int] = set()             # the keys they involve
+        self._keys: list[int] = []                  # the window's keys (order of the dense system)
+        self._kind: dict[int, int] = {}             # key -> Symbol chr
+        self._offs: dict[int, int] = {}             # offset of each key in the dense system
+        self._p = 0                                 # dimension of the previous state
+        self._cov: np.ndarray | None = None         # joint covariance of keys[len(prev):]
         self._marginal: tuple[np.ndarray, np.ndarray] | None = None
 
-    @staticmethod
-    def _dim(key: int) -> int:
-        return 6 if gtsam.Symbol(key).chr() in (_X_CHR, _V_CHR) else 3
+    def _dim(self, key: int) -> int:
+        return 6 if self._kind[key] in (_X_CHR, _V_CHR) else 3
 
     # -- updates ------------------------------------------------------------------------------------------------
     def update(self, g: gtsam.NonlinearFactorGraph | None = None, values: gtsam.Values | None = None,
                stamps=None) -> None:
         if values is not None and values.size():
             self.theta.insert(values)
-            for key in values.keys():
-                self.delta[int(key)] = np.zeros(self._dim(int(key)))
-        if g is not None:
+            new = [int(key) for key in values.keys()]
+            for key in new:
+                self._kind[key] = gtsam.Symbol(key).chr()
+                self.delta[key] = np.zeros(self._dim(key))
+            rank = {_X_CHR: 0, _V_CHR: 1}
+            self._keys.extend(sorted(new, key=lambda k: (rank.get(self._kind[k], 2), k)))   # X, V, planes
+            self._layout()
+        if g is not None and g.size():
+            self._graph.push_back(g)
             for i in range(g.size()):
                 f = g.at(i)
                 if f is not None:
-                    self._entries.append([f, [int(k) for k in f.keys()], None])
+                    self._present.update(int(k) for k in f.keys())
         self._n_updates += 1
         if self._n_updates % self._skip == 0:
             self._relinearize()
         self._solve()
 
+    def _layout(self) -> None:
+        offs, o = {}, 0
+        for key in self._keys:
+            offs[key] = o
+            o += self._dim(key)
+        self._offs, self._n = offs, o
+
     def _relinearize(self) -> None:
-        moved = []
         for key, d in self.delta.items():
             if key in self.fixed:
                 continue
-            c = gtsam.Symbol(key).chr()
+            c = self._kind[key]
             if c == _V_CHR:
                 continue                             # V enters linearly: never relinearised (as in iSAM2)
-            if (np.any(np.abs(d) > self._thr_x) if c == _X_CHR else np.max(np.abs(d)) > self._thr_p):
-                moved.append(key)
-        if not moved:
-            return
-        for key in moved:
-            if gtsam.Symbol(key).chr() == _X_CHR:
-                self.theta.update(key, self.theta.atPose3(key).retract(self.delta[key]))
-            else:
-                self.theta.update(key, self.theta.atOrientedPlane3(key).retract(self.delta[key]))
-            self.delta[key] = np.zeros_like(self.delta[key])
-        ms = set(moved)
-        for e in self._entries:
-            if e[2] is not None and not ms.isdisjoint(e[1]):
-                e[2] = None
+            if c == _X_CHR:
+                if np.any(np.abs(d) > self._thr_x):
+                    self.theta.update(key, self.theta.atPose3(key).retract(d))
+                    self.delta[key] = np.zeros(6)
+            elif np.max(np.abs(d)) > self._thr_p:
+                self.theta.update(key, self.theta.atOrientedPlane3(key).retract(d))
+                self.delta[key] = np.zeros(3)
 
     def _solve(self) -> None:
-        linear = gtsam.GaussianFactorGraph()
-        present: set[int] = set()
-        for e in self._entries:
-            if e[2] is None:
-                e[2] = e[0].linearize(self.theta)
-            linear.push_back(e[2])
-            present.update(e[1])
-        prior_keys = self._prior[0] if self._prior is not None else []
-        prev = [k for k in self.prev if k in present or k in prior_keys]
-        rest = sorted((present | set(prior_keys)) - set(prev),
-                      key=lambda k: (gtsam.Symbol(k).chr() not in (_X_CHR, _V_CHR), k))
-        order = prev + rest
-        offs, o = {}, 0
-        for key in order:
-            offs[key] = o
-            o += self._dim(key)
-        n, p = o, sum(self._dim(k) for k in prev)
+        n, p, offs = self._n, self._p, self._offs
+        linear = self._graph.linearize(self.theta)
         A = np.zeros((n, n))
         b = np.zeros(n)
         if linear.size():
             ordering = gtsam.Ordering()
+            present = self._present
             idx = []
-            for key in order:
+            for key in self._keys:
                 if key in present:
                     ordering.push_back(key)
-                    idx.extend(range(offs[key], offs[key] + self._dim(key)))
+                    if len(present) < len(self._keys):
+                        idx.extend(range(offs[key], offs[key] + self._dim(key)))
             H, eta = linear.hessian(ordering)
-            if len(idx) == n:
+            if len(present) == len(self._keys):
                 A += H
                 b += eta
             else:
@@ -173,32 +170,50 @@ class WindowFilter:
                 A[np.ix_(ix, ix)] += H
                 b[ix] += eta
         if self._prior is not None:
-            pk, Ap, bp = self._prior
-            ix = np.concatenate([np.arange(offs[k], offs[k] + self._dim(k)) for k in pk])
-            A[np.ix_(ix, ix)] += Ap
-            b[ix] += bp
+            q = self._prior[1].shape[0]
+            A[0:q, 0:q] += self._prior[1]
+            b[0:q] += self._prior[2]
         x, cov, Am, bm, bad = schur_solve(A, b, p)
         if bad >= 0:
-            raise _indeterminant(next(k for k in order if offs[k] <= bad < offs[k] + self._dim(k)))
-        for key in order:
-            self.delta[key] = x[offs[key]:offs[key] + self._dim(key)]
-        self._keys = rest
-        self._slices = {k: slice(offs[k] - p, offs[k] - p + self._dim(k)) for k in rest}
+            raise _indeterminant(next(k for k in self._keys if offs[k] <= bad < offs[k] + self._dim(k)))
+        for key in self._keys:
+            o = offs[key]
+            self.delta[key] = x[o:o + self._dim(key)]
         self._cov, self._marginal = cov, (Am, bm)
 
     def freeze(self, *keys: int) -> None:
         """End of an epoch: `keys` (X(k), V(k)) become the previous state; the previous one is marginalised
-        (its information is in the marginal of the last solve, the prior from now on)."""
+        (its information is in the marginal of the last solve, the prior from now on, reordered to
+        [keys, planes])."""
         for key in self.prev:
-            if self.theta.exists(key):
-                self.theta.erase(key)
+            self.theta.erase(key)
             self.delta.pop(key, None)
-        self._prior = (list(self._keys), self._marginal[0], self._marginal[1])
-        self._entries = []
-        self.prev = [int(k) for k in keys]
-        self.fixed = set(self._keys)
+            self._kind.pop(key, None)
+        rest = [k for k in self._keys if k not in self.prev]
+        first = [int(k) for k in keys]
+        new_order = first + [k for k in rest if k not in first]
+        Am, bm = self._marginal
+        if new_order == rest:
+            self._prior = (new_order, Am, bm)
+        else:
+            base = {k: self._offs[k] - self._p for k in rest}
+            perm = np.concatenate([np.arange(base[k], base[k] + self._dim(k)) for k in new_order])
+            self._prior = (new_order, Am[np.ix_(perm, perm)], bm[perm])
+            self._cov = self._cov[np.ix_(perm, perm)]
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._present = set()
+        self.prev = first
+        self.fixed = set(new_order)
+        self._keys = list(new_order)
+        self._p = sum(self._dim(k) for k in first)
+        self._layout()
 
     # -- results ------------------------------------------------------------------------------------------------
+    def _block(self, key: int) -> slice:
+        """The block of a key in the covariance (which holds the keys after the previous state)."""
+        o = self._offs[key] - (self._p if self._cov.shape[0] < self._n else 0)
+        return slice(o, o + self._dim(key))
+
     def pose(self, key: int) -> gtsam.Pose3:
         return self.theta.atPose3(key).retract(self.delta[key])
 
@@ -208,10 +223,8 @@ class WindowFilter:
     def estimate(self) -> gtsam.Values:
         """Estimates of the window's variables (the previous state one-step smoothed)."""
         out = gtsam.Values()
-        for key in dict.fromkeys([*self.prev, *self._keys]):
-            if not self.theta.exists(key) or key not in self.delta:
-                continue
-            c = gtsam.Symbol(key).chr()
+        for key in self._keys:
+            c = self._kind[key]
             if c == _X_CHR:
                 out.insert(key, self.pose(key))
             elif c == _V_CHR:
@@ -221,8 +234,9 @@ class WindowFilter:
         return out
 
     def joint(self, keys: list[int]) -> np.ndarray:
-        """Joint marginal covariance of solved keys (not the previous state) in their tangent spaces."""
-        sl = [self._slices[k] for k in keys]
+        """Joint marginal covariance (tangent spaces) of keys solved in the last update, not the previous state
+        (after :meth:`freeze`: of the new previous state and the planes)."""
+        sl = [self._block(k) for k in keys]
         if len(sl) == 2 and sl[0].stop == sl[1].start:
             s = slice(sl[0].start, sl[1].stop)
             return self._cov[s, s].copy()
@@ -230,7 +244,7 @@ class WindowFilter:
         return self._cov[np.ix_(idx, idx)].copy()
 
     def marginal(self, key: int) -> np.ndarray:
-        s = self._slices[key]
+        s = self._block(key)
         return self._cov[s, s].copy()
 
 
@@ -430,7 +444,8 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
             vals = gtsam.Values()
             vals.insert(X(k), pose_p)
             vals.insert(V(k), vel_p)
-            vals.insert(new_planes)
+            if new_planes.size():
+                vals.insert(new_planes)
             stamps = None
             if lag_s is not None:
                 stage = "marginalisation"
@@ -466,7 +481,8 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
             out.graph.push_back(g)
             out.values.insert(X(k), est)
             out.values.insert(V(k), vel_prev)
-            out.values.insert(new_planes)
+            if new_planes.size():
+                out.values.insert(new_planes)
         out.records.append(record_of(ep, asg))
         if keep_factors:                                   # (the smoother re-assigns from these)
             out.assignments.append(asg)
