@@ -167,7 +167,9 @@ def test_vectorised_problem_linearises_like_the_custom_factor_graph(case, monkey
             for key in v1.keys():
                 delta.insert(key, rng.normal(0, 1e-2, da.at(key).shape))
         assert la.error(delta) == pytest.approx(lb.error(delta), rel=1e-10)
-    assert vec.error(v1) == pytest.approx(ref.factors.error(v2), rel=1e-12)
+    # the reference graph's point factors may themselves be compressed (sufficient statistics, A1): both sides
+    # then sum squares through different cancellations, so the same 1e-10 as the quadratic forms above
+    assert vec.error(v1) == pytest.approx(ref.factors.error(v2), rel=1e-10)
     assert vec.error(v1) == pytest.approx(vec.as_factor_graph().error(v1), rel=1e-12)
     s1, s2 = solve(vec, v1), solve(ref, v2)
     for k in range(K):
