@@ -282,19 +282,25 @@ def test_one_iteration_equals_covariance_form_ekf(rng, kernels):
     np.testing.assert_allclose(run.P, P1, atol=1e-10)
 
 
-def test_epoch_without_points_is_a_pure_prediction(rng):
+@pytest.mark.parametrize("kernels", [False, True])
+def test_epoch_without_points_is_a_pure_prediction(rng, kernels):
+    from georef_fg.estimators import iekf_kernels
+
     dt, K = 0.1, 6
     tr = cv_truth(K, dt)
     eps = make_epochs(tr, dt, rng, n_per_plane=20, empty=(3,))
     cfg = EstimationConfig()
     asg = NearestPlaneAssigner()
-    run = _Run(ctx_for(cfg, asg, truth_initial(tr, (0.02, 0, 0)), dt))
+    run = _Run(ctx_for(cfg, asg, truth_initial(tr, (0.02, 0, 0)), dt), kernels)
     for k in range(3):
         run.step(eps[k])
     x2, P2 = run.x.copy(), run.P.copy()
     calls = asg.calls
     info = run.step(eps[3])
-    xp, Pp = run.system.predict(run.layout, x2, P2, dt)
+    if run.fused:                     # the prediction kernel (same F, Q; matrix products in its own order)
+        xp, Pp = iekf_kernels.predict(x2, P2, *run.system.matrices(run.layout, dt))
+    else:
+        xp, Pp = run.system.predict(run.layout, x2, P2, dt)
     np.testing.assert_array_equal(run.x, xp)
     np.testing.assert_array_equal(run.P, Pp)
     assert info["iterations"] == 0 and info["n_points"] == 0 and asg.calls == calls   # not even assigned
@@ -533,3 +539,25 @@ def test_innovation_gate_drops_a_pose_information_outlier_per_block(rng, kernels
     np.testing.assert_allclose(g.euler_rad, r.euler_rad, atol=1e-12)
     assert np.linalg.norm(u.positions[k_bad] - tr.t[k_bad]) > 1.0
     assert np.linalg.norm(g.positions[k_bad] - tr.t[k_bad]) < 0.1
+
+
+def test_checkpoint_writing_is_not_estimator_time(rng, tmp_path, monkeypatch):
+    """Epoch checkpoints (georef_fg.checkpoint) are crash safety of the pipeline, not estimator work: the time
+    spent writing them is left out of the IEKF's runtime_s and of the pipeline's wall time (run_estimator), and
+    reported as checkpoint_s. Each file write is slowed by 0.1 s here (chunk + manifest: 0.2 s per checkpoint,
+    five checkpoints): the run time stays far below that second."""
+    import time as _time
+
+    import georef_fg.checkpoint as ckmod
+    from georef_fg.pipeline import run_estimator
+
+    dt, K = 0.1, 30
+    tr = cv_truth(K, dt)
+    eps = make_epochs(tr, dt, rng, n_per_plane=10)
+    write = ckmod._atomic_write
+    monkeypatch.setattr(ckmod, "_atomic_write", lambda *a: (_time.sleep(0.1), write(*a))[1])
+    ck = ckmod.open_checkpoint(tmp_path, "iekf", {"test": 1}, 5, K, False)
+    ctx = EstimationContext(EstimationConfig(), NearestPlaneAssigner(), truth_initial(tr), dt, None, ck)
+    res, wall = run_estimator(IEKF(), eps, ctx)
+    assert ck.n_saved == 5 and ck.save_s >= 5 * 0.2           # chunk + manifest per checkpoint
+    assert res.runtime_s < 0.5 and wall < 0.5 and abs(wall - res.runtime_s) < 0.1

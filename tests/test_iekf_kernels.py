@@ -190,9 +190,11 @@ def test_singular_iteration_matrix_raises_like_the_numpy_path():
 
 
 def test_fixed_epoch_is_not_recompiled_in_a_run():
-    """The warm-up compiles fixed_epoch for the argument types a run passes: no compilation inside run()."""
+    """The warm-up compiles fixed_epoch and predict for the argument types a run passes: no compilation inside
+    run()."""
     ik.warm_up()
     n0 = len(ik.fixed_epoch.signatures)
+    assert len(ik.predict.signatures) == 1
     rng = np.random.default_rng(2)
     tr = cv_truth(6, 0.1)
     eps = make_epochs(tr, 0.1, rng, n_per_plane=10, pose_sigma=(0.1, 0.01), empty=(3,))
@@ -207,7 +209,7 @@ def test_fixed_epoch_is_not_recompiled_in_a_run():
     for asg in (NearestPlaneAssigner(), ReadOnly()):
         res = IEKF(kernels=True).run(eps, ctx_for(EstimationConfig(), asg, truth_initial(tr), 0.1))
         assert res.n_points.max() == 50            # 5 planes x 10 points
-    assert len(ik.fixed_epoch.signatures) == n0 == 1
+    assert len(ik.fixed_epoch.signatures) == n0 == 1 and len(ik.predict.signatures) == 1
 
 
 def test_iekf_kernel_flag(monkeypatch):
@@ -227,3 +229,25 @@ def test_iekf_kernel_flag(monkeypatch):
     assert np.max(np.abs(r0.positions - r1.positions)) <= 1e-9
     assert np.max(np.abs(r0.euler_rad - r1.euler_rad)) <= 1e-9
     assert r0.n_points.min() > 50
+
+
+def test_predict_kernel_equals_the_system_model():
+    """iekf_kernels.predict with SystemModel's F, Q against SystemModel.predict (numpy), with an angle that
+    wraps and a state with a constraint plane."""
+    from georef_fg.config import ProcessNoise
+    from georef_fg.estimators.state import StateLayout, SystemModel
+
+    rng = np.random.default_rng(17)
+    sm = SystemModel(ProcessNoise(form="white_acceleration"), 0.01)
+    for lay in (StateLayout(), StateLayout(("w",))):
+        u = lay.dim
+        x = rng.normal(size=u)
+        x[5], x[11] = 3.14, 5.0                      # kappa + dt * rate crosses pi: wrapped
+        A = rng.normal(size=(u, u))
+        P = A @ A.T
+        for dt in (0.01, 0.05):
+            xr, Pr = sm.predict(lay, x, P, dt)
+            xk, Pk = ik.predict(x, P, *sm.matrices(lay, dt))
+            np.testing.assert_allclose(xk, xr, rtol=0, atol=1e-14)
+            np.testing.assert_allclose(Pk, Pr, rtol=1e-13, atol=1e-13)
+            assert xr[5] < 0 and xk[5] < 0

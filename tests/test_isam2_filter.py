@@ -165,3 +165,31 @@ def test_robust_kernel_downweights_offset_facade():
         res = ISAM2Filter().run(scene.epochs, make_ctx(scene, make_config(robust_kernel=kernel)))
         errs[kernel] = np.abs(res.positions[-1, 0] - scene.truth_t[-1, 0])
     assert errs["huber"] < 0.5 * errs["none"]
+
+
+def test_window_backend_equals_full_history_isam2():
+    """The default "window" filter (explicit marginalisation, previous state held) and one gtsam.ISAM2 over the
+    whole history with the past held (noRelinKeys) are the same filter: same linearisation points, same
+    relinearisation rule, same information. Noisy points and pose information, relinearisations happen."""
+    scene = make_scene(K=30, sigma_points=0.05, points_per_plane=8, seed=17, pose_obs_sigma=(0.3, deg(1.0)))
+    cfg = make_config(relinearize_threshold=1e-3)
+    ctx = make_ctx(scene, cfg, t0=scene.truth_t[0] + [0.3, -0.2, 0.1], theta0=scene.truth_theta[0] + 0.01)
+    a = ISAM2Filter(smoothed=False).run(scene.epochs, ctx)
+    b = ISAM2Filter(full_history=True, smoothed=False).run(scene.epochs, ctx)
+    assert a.complete and b.complete
+    assert np.max(a.iterations) > 1                          # the initial offset makes it iterate
+    np.testing.assert_array_equal(a.iterations, b.iterations)
+    np.testing.assert_allclose(a.positions, b.positions, atol=1e-9)
+    np.testing.assert_allclose(a.euler_rad, b.euler_rad, atol=1e-10)
+    np.testing.assert_allclose(a.covariances, b.covariances, rtol=1e-7, atol=1e-14)
+
+
+def test_window_backend_close_to_fixed_lag_smoother_filter():
+    """gtsam.IncrementalFixedLagSmoother with a lag of 1.5 epochs (the former backend): the same filter except that
+    it may relinearise the state two epochs back once more; agreement far below the noise."""
+    scene = make_scene(K=30, sigma_points=0.05, points_per_plane=8, seed=17, pose_obs_sigma=(0.3, deg(1.0)))
+    ctx = make_ctx(scene, make_config(), t0=scene.truth_t[0] + 0.2)
+    a = ISAM2Filter(smoothed=False).run(scene.epochs, ctx)
+    b = ISAM2Filter(smoothed=False, backend="ifls").run(scene.epochs, ctx)
+    np.testing.assert_allclose(a.positions, b.positions, atol=1e-6)
+    np.testing.assert_allclose(a.covariances, b.covariances, rtol=1e-5, atol=1e-12)

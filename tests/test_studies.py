@@ -79,6 +79,27 @@ def test_aggregate_closed_form():
     assert a["p2_5"] == pytest.approx(np.percentile([1, 2, 3, 4], 2.5))
 
 
+def test_incomplete_estimator_is_left_out_and_reported():
+    """An estimator that stopped early (complete = false) covers only part of the run: its row carries an
+    'incomplete' error, the aggregates leave it out, the error count groups the tasks it happened in."""
+    from georef_fg.studies.outputs import estimator_errors
+    from georef_fg.studies.runner import _rows_from_summary
+
+    task = {"variant": "v", "realisation": 0, "seed": 1, "swept": {}}
+    rows = []
+    for k, (stop, rmse) in enumerate(((101, 0.01), (107, 0.02), (None, 0.04))):
+        est = {"rmse_m": {"east": rmse, "north": rmse, "up": rmse}, "complete": stop is None,
+               "epochs": stop or 500, "runtime_s": 1.0,
+               "diagnostics": {} if stop is None else {"error": f"update failed at epoch {stop}"}}
+        rows += _rows_from_summary({**task, "realisation": k}, {"preprocess": {"epochs": 500},
+                                                                "estimators": {"fixed-lag": est}})
+    assert rows[0]["error"] == "incomplete: 101 of 500 epochs (update failed at epoch 101)"
+    assert rows[2]["error"] is None and rows[2]["epochs"] == 500
+    a = next(x for x in aggregate(rows) if x["metric"] == "rmse_east")
+    assert a["n"] == 1 and a["mean"] == 0.04
+    assert estimator_errors(rows) == {("fixed-lag", "incomplete: # of # epochs (update failed at epoch #)"): 2}
+
+
 @pytest.fixture(scope="module")
 def pool_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("study_pool")

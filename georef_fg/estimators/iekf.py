@@ -402,8 +402,12 @@ class _Run:
     def step(self, ep: Epoch) -> dict:
         lay = self.layout
         if self.t_prev is not None:
-            self.x, self.P = self.system.predict(lay, self.x, self.P, effective_dt(self.t_prev, ep.time_s,
-                                                                                  self.ctx.dt_s))
+            dt = effective_dt(self.t_prev, ep.time_s, self.ctx.dt_s)
+            if self.fused:                          # the same F, Q in one kernel call
+                self.x, self.P = _k.predict(kernel_array(self.x), kernel_array(self.P),
+                                            *self.system.matrices(lay, dt))
+            else:
+                self.x, self.P = self.system.predict(lay, self.x, self.P, dt)
         self.t_prev = ep.time_s
         info = {"iterations": 0, "n_points": 0, "n_planes": 0, "active": False, "gated": 0, "rejected": 0,
                 "pose_gated": 0, "plane_ids": frozenset()}

@@ -19,7 +19,7 @@ import numpy as np
 
 from georef_fg._numba import njit
 
-__all__ = ["fixed_normal_equations", "fixed_epoch", "rotation_and_rates", "warm_up",
+__all__ = ["fixed_normal_equations", "fixed_epoch", "predict", "rotation_and_rates", "warm_up",
            "STATUS_OK", "STATUS_CHOLESKY", "STATUS_SINGULAR"]
 
 #: fixed_epoch status: done; P^- not numerically positive definite (the caller forms the posterior with its
@@ -266,30 +266,69 @@ def fixed_epoch(pb: np.ndarray, nrm: np.ndarray, off: np.ndarray, sigma: np.ndar
         if keep[i] and not used[pidx[i]]:
             used[pidx[i]] = True
             n_used += 1
+    # The whitened row of point i at x_m is linear in z_i = [n_i / sigma_i, vec(n_i p_b,i^T) / sigma_i,
+    # d_i / sigma_i] (13): e_i = T(x_m) z_i (see _row: n^T dR p = vec(dR) . vec(n p^T)), so the normal
+    # equations of every iteration are T (sum_i z_i z_i^T) T^T: one pass over the points per epoch.
+    Z = np.zeros((13, 13))
+    if n_rows:
+        z = np.empty(13)
+        for i in range(N):
+            if not keep[i]:
+                continue
+            w = 1.0 / sigma[i]
+            p0, p1, p2 = pb[i, 0], pb[i, 1], pb[i, 2]
+            for a in range(3):
+                na = nrm[i, a] * w
+                z[a] = na
+                z[3 + 3 * a] = na * p0
+                z[4 + 3 * a] = na * p1
+                z[5 + 3 * a] = na * p2
+            z[12] = off[i] * w
+            for r in range(13):
+                zr = z[r]
+                for c in range(r, 13):
+                    Z[r, c] += zr * z[c]
+        for r in range(13):
+            for c in range(r):
+                Z[r, c] = Z[c, r]
+    T = np.zeros((7, 13))
+    for a in range(3):
+        T[a, a] = 1.0
+    T[6, 12] = -1.0
+    TZ = np.empty((7, 13))
     n_iter = 1 if n_rows == 0 else max_iter
     xm = x_minus.copy()
     x_new = np.empty(u)
-    JJ = np.empty((7, 7))
+    JJ = np.zeros((7, 7))
     S = np.empty((6, 6))
     b = np.empty(6)
     y = np.empty(6)
     iterations = 0
     for it in range(n_iter):
         iterations = it + 1
-        JJ[:, :] = 0.0
-        if n_rows:
+        if n_rows:                                # JJ[:6] = T Z T^T (rows of J and the gradient)
             rotation_and_rates(xm[3], xm[4], xm[5], Rk)
-            for i in range(N):
-                if not keep[i]:
-                    continue
-                _row(pb, nrm, off, i, 1.0 / sigma[i], xm, Rk, e)
-                for r in range(7):
-                    er = e[r]
-                    for c in range(r, 7):
-                        JJ[r, c] += er * e[c]
+            for a in range(9):
+                ia, ja = a // 3, a % 3
+                for k in range(1, 4):
+                    T[2 + k, 3 + a] = Rk[k, ia, ja]
+                T[6, 3 + a] = Rk[0, ia, ja]
+            for a in range(3):
+                T[6, a] = xm[a]
             for r in range(7):
-                for c in range(r):
-                    JJ[r, c] = JJ[c, r]
+                for c in range(13):
+                    acc = 0.0
+                    for k in range(13):
+                        acc += T[r, k] * Z[k, c]
+                    TZ[r, c] = acc
+            for r in range(6):
+                for c in range(r, 7):
+                    acc = 0.0
+                    for k in range(13):
+                        acc += TZ[r, k] * T[c, k]
+                    JJ[r, c] = acc
+                    if c < 6:
+                        JJ[c, r] = acc
         for r in range(6):
             for c in range(6):
                 J[r, c] = JJ[r, c]
@@ -334,9 +373,39 @@ def fixed_epoch(pb: np.ndarray, nrm: np.ndarray, off: np.ndarray, sigma: np.ndar
     return xm, Pp, J, used, iterations, n_rows, n_used, pose_gated, STATUS_OK, 0
 
 
+@njit
+def predict(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """state.SystemModel.predict with its F, Q: x^- = F x (Euler angles x[3:6] wrapped), P^- = F P F^T + Q."""
+    u = x.shape[0]
+    xp = np.empty(u)
+    for r in range(u):
+        acc = 0.0
+        for c in range(u):
+            acc += F[r, c] * x[c]
+        xp[r] = acc
+    for j in range(3, 6):
+        xp[j] = _wrap(xp[j])
+    FP = np.empty((u, u))
+    for r in range(u):
+        for c in range(u):
+            acc = 0.0
+            for k in range(u):
+                acc += F[r, k] * P[k, c]
+            FP[r, c] = acc
+    Pp = np.empty((u, u))
+    for r in range(u):
+        for c in range(u):
+            acc = 0.0
+            for k in range(u):
+                acc += FP[r, k] * F[c, k]
+            Pp[r, c] = acc + Q[r, c]
+    return xp, Pp
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) the kernels with the argument types the IEKF uses."""
     fixed_normal_equations(np.zeros((2, 9)), np.zeros((2, 7)), np.zeros(2), np.zeros(3), np.zeros((9, 4)))
+    predict(np.zeros(12), np.eye(12), np.eye(12), np.eye(12))
     z = np.zeros(3)
     fixed_epoch(np.zeros((2, 3)), np.ones((2, 3)), np.zeros(2), np.ones(2), np.zeros(2, dtype=np.int64), 1,
                 np.zeros(12), np.eye(12), True, z, z, 1.0, 0.1, 3.0, 2, 1e-4)

@@ -9,6 +9,7 @@ import html
 import io
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -81,6 +82,17 @@ def format_aggregates(aggs: list[dict[str, Any]]) -> str:
         lines.append(f"{v:<28}{e:<15}" + "".join(f"{c:>16}" for c in cells)
                      + (f"{ne['mean']:8.2f}" if ne else f"{'-':>8}") + f"{n:>4}")
     return "\n".join(lines)
+
+
+def estimator_errors(rows: list[dict[str, Any]]) -> dict[tuple[str, str], int]:
+    """(estimator, error message with its numbers replaced by '#') -> number of tasks in which that estimator
+    failed (or stopped early, "incomplete: ...") so; such rows are not in the aggregates."""
+    out: dict[tuple[str, str], int] = {}
+    for r in rows:
+        if r.get("error"):
+            k = (r["estimator"], re.sub(r"\d+", "#", str(r["error"])))
+            out[k] = out.get(k, 0) + 1
+    return out
 
 
 def timing_medians(timings: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -217,10 +229,7 @@ def _html(study, aggs, figs, failed, study_rows) -> str:
     imgs = "".join(f'<figure><img alt="{html.escape(c)}" src="data:image/png;base64,'
                    f'{base64.b64encode(p.read_bytes()).decode()}"><figcaption>{html.escape(c)}</figcaption></figure>'
                    for c, p in figs)
-    errs: dict[tuple[str, str], int] = {}
-    for r in study_rows:
-        if r.get("error"):
-            errs[(r["estimator"], str(r["error"]))] = errs.get((r["estimator"], str(r["error"])), 0) + 1
+    errs = estimator_errors(study_rows)
     fail = "".join(f"<li>{html.escape(f)}</li>" for f in failed) + "".join(
         f"<li>{html.escape(e)} failed in {n} task(s): {html.escape(m)}</li>" for (e, m), n in errs.items())
     return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>study {html.escape(study.settings.name)}"

@@ -255,15 +255,23 @@ def prepared_epochs(dataset: Any, base: Path, cfg: Any, epochs: int | None) -> t
 
 
 def _rows_from_summary(task: dict[str, Any], summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per estimator of a task's summary. An estimator that stopped early (complete = false: its
+    RMSE covers only the epochs before it stopped) gets an `error` ("incomplete: ..."), so that it is left
+    out of the aggregates like a failed one and reported."""
     rows = []
+    n_epochs = (summary.get("preprocess") or {}).get("epochs")
     for name, e in (summary.get("estimators") or {}).items():
         r = e.get("rmse_m") or {}
+        error = e.get("error")
+        if error is None and e.get("complete") is False:
+            why = (e.get("diagnostics") or {}).get("error") or "stopped early"
+            error = f"incomplete: {e.get('epochs')} of {n_epochs} epochs ({why})"
         rows.append({"variant": task["variant"], "realisation": task["realisation"], "seed": task["seed"],
                      "estimator": name, **{f"swept.{k}": v for k, v in task["swept"].items()},
                      "rmse_east": r.get("east"), "rmse_north": r.get("north"), "rmse_up": r.get("up"),
                      "rmse_horizontal": r.get("horizontal"), "rmse_3d": r.get("3d"),
                      "nees_share_95": e.get("nees_share_95"), "runtime_s": e.get("runtime_s"),
-                     "error": e.get("error")})
+                     "epochs": e.get("epochs"), "error": error})
     return rows
 
 
@@ -451,16 +459,6 @@ def complete_duplicate(task: dict[str, Any], source: dict[str, Any]) -> None:
     atomic_write_text(Path(task["task_dir"]) / TASK_FILE, json.dumps(out, indent=1, allow_nan=False, default=str))
 
 
-def estimator_errors(rows: list[dict[str, Any]]) -> dict[tuple[str, str], int]:
-    """(estimator, error message) -> number of tasks in which that estimator failed so."""
-    out: dict[tuple[str, str], int] = {}
-    for r in rows:
-        if r.get("error"):
-            k = (r["estimator"], str(r["error"]))
-            out[k] = out.get(k, 0) + 1
-    return out
-
-
 @contextmanager
 def _nullcontext(x):
     yield x
@@ -486,7 +484,7 @@ def run_study_from_cli(study: Path, out: Path, scheduler: str | None = None, das
                        workers: int | None = None, realisations: int | None = None, epochs: int | None = None,
                        resume: bool = False, progress: bool = True) -> StudyResult:
     """`georef-fg study`: run, then print the aggregate table and the paths."""
-    from georef_fg.studies.outputs import format_aggregates, format_timings, timing_medians
+    from georef_fg.studies.outputs import estimator_errors, format_aggregates, format_timings, timing_medians
 
     with make_executor(scheduler, dask_local, workers) as ex:
         res = run_study(study, out, ex, realisations=realisations, epochs=epochs, resume=resume,
