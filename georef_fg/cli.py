@@ -91,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verbose", "-v", action="store_true", help="log at INFO level to stderr")
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("inspect", help="statistics of a building model, DTM, scan file, dataset or scenario")
+    s = sub.add_parser("inspect", help="statistics of a building model, DTM, scan file, dataset, scenario or results "
+                                       "folder (assignment counts vs the thesis Table 5.1)")
     s.add_argument("path")
     s.add_argument("--json", action="store_true", help="print JSON")
     s.add_argument("--crs", help="CRS of the file when it names none (EPSG code, URN)")

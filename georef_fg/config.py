@@ -70,6 +70,9 @@ class AssignmentConfig(_Frozen):
     use_dtm: bool = True
     dtm_gate_m: float = Field(0.5, gt=0)
     min_dtm_points_per_cell: int = Field(3, ge=1)
+    # DTM cell-border buffer (m, plan view): a point within this distance of its cell's border is not assigned
+    # to the DTM (objectspace/assignment.py step 3; the grid structure of the thesis's Fig. 5.16); 0 = off
+    dtm_cell_buffer_m: float = Field(0.0, ge=0)
     # robust gates against clutter and model errors (issue 8; georef_fg/objectspace/robust_gates.py), opt-in:
     # occluder test: per facade the wall is located from the back (at this quantile, at least the 2nd point, of
     # the distances towards the sensor) and points clearly in front of it (objects between sensor and wall) are
@@ -134,6 +137,11 @@ class EstimationConfig(_Frozen):
     def _known_estimators(cls, v: tuple[str, ...]) -> tuple[str, ...]:
         if not v:
             raise ValueError("at least one estimator is needed")
+        from georef_fg.estimators.registry import ESTIMATORS   # lazy: the registry imports the estimators
+
+        bad = [e for e in v if e not in ESTIMATORS]
+        if bad:
+            raise ValueError(f"unknown estimator {bad[0]!r} (known: {', '.join(ESTIMATORS)})")
         return v
 
 

@@ -752,6 +752,9 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
     for item in names_or_est:
         if isinstance(item, str) and item not in ESTIMATORS:
             raise ConfigError(f"unknown estimator '{item}' (known: {', '.join(ESTIMATORS)})", "estimators")
+    from georef_fg.validation import check_trajectory_extent
+
+    check_trajectory_extent(dataset)          # a trajectory far outside the model: DataError (issue 8 item 3)
 
     # 1. the epoch stream (read, calibrate, subsample, pose information): shared, done once
     # (prepared: the result of prepare_epochs_with_stats(dataset, cfg, epochs) made by the caller, e.g. a study

@@ -2,8 +2,11 @@
 constant-velocity data, predicted covariance handed to the assigner, failures -> incomplete results."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import gtsam
 import numpy as np
+import pytest
 
 from georef_fg.config import deg
 from georef_fg.estimators.graph import factors as fac
@@ -132,7 +135,7 @@ def test_failure_becomes_incomplete_result(monkeypatch):
         return orig(self, k, dt)
 
     monkeypatch.setattr(GraphBuilder, "motion_factor", broken)
-    res = ISAM2Filter().run(scene.epochs, ctx)
+    res = ISAM2Filter(fused=False).run(scene.epochs, ctx)          # the gtsam-based loop uses motion_factor
     assert not res.complete and res.epochs == 3
     msg = res.diagnostics["error"]
     assert "epoch 3" in msg and "x3" in msg
@@ -193,3 +196,92 @@ def test_window_backend_close_to_fixed_lag_smoother_filter():
     b = ISAM2Filter(smoothed=False, backend="ifls").run(scene.epochs, ctx)
     np.testing.assert_allclose(a.positions, b.positions, atol=1e-6)
     np.testing.assert_allclose(a.covariances, b.covariances, rtol=1e-5, atol=1e-12)
+
+
+# -- the fused window loop (graph.fast_window) against the gtsam-based reference loop ------------------------------
+
+def _fused_and_reference(scene, ctx):
+    a = ISAM2Filter(fused=False)
+    b = ISAM2Filter(fused=True)
+    ra, rb = a.run(scene.epochs, ctx), b.run(scene.epochs, ctx)
+    return a, b, ra, rb
+
+
+@pytest.mark.parametrize("graph_kw, gap", [({"relinearize_threshold": 1e-3}, False),
+                                           ({"relinearize_threshold": 1e-3, "relinearize_skip": 2}, False),
+                                           ({}, True)])
+def test_fused_loop_equals_reference_loop(graph_kw, gap):
+    """Same filter (predictions, assignments, relinearisations, iterations, covariances) to rounding: noisy
+    points and pose information, an initial offset that makes it iterate; a gap in the epoch stream (dt changes);
+    relinearize_skip 2."""
+    from georef_fg.estimators.graph import fast_window
+
+    scene = make_scene(K=30, sigma_points=0.05, points_per_plane=8, seed=17, pose_obs_sigma=(0.3, deg(1.0)))
+    if gap:
+        scene.epochs[:] = [e if e.index < 15 else replace(e, time_s=e.time_s + 0.25) for e in scene.epochs]
+    cfg = make_config(**graph_kw)
+    ctx = make_ctx(scene, cfg, t0=scene.truth_t[0] + [0.3, -0.2, 0.1], theta0=scene.truth_theta[0] + 0.01)
+    a, b, ra, rb = _fused_and_reference(scene, ctx)
+    assert isinstance(b.run_data, fast_window.FastRun) and not isinstance(a.run_data, fast_window.FastRun)
+    assert ra.complete and rb.complete
+    assert np.max(ra.iterations) > 1
+    np.testing.assert_array_equal(ra.iterations, rb.iterations)
+    np.testing.assert_allclose(rb.positions, ra.positions, atol=1e-9)
+    np.testing.assert_allclose(rb.euler_rad, ra.euler_rad, atol=1e-10)
+    np.testing.assert_allclose(rb.covariances, ra.covariances, rtol=1e-7, atol=1e-14)
+    np.testing.assert_array_equal(rb.n_points, ra.n_points)
+    sa, sb = ra.diagnostics["smoothed"], rb.diagnostics["smoothed"]
+    np.testing.assert_allclose(sb.positions, sa.positions, atol=1e-9)
+    np.testing.assert_allclose(sb.covariances, sa.covariances, rtol=1e-7, atol=1e-14)
+
+
+def test_fused_loop_graph_and_values_equal_reference():
+    """The graph and values a FastRun makes on request: the reference loop's factors (same count, same error at
+    any values) and filtered values."""
+    scene = make_scene(K=12, sigma_points=0.05, points_per_plane=8, seed=3, pose_obs_sigma=(0.3, deg(1.0)))
+    ctx = make_ctx(scene, make_config(), t0=scene.truth_t[0] + 0.1)
+    a, b, _, _ = _fused_and_reference(scene, ctx)
+    ga, gb = a.run_data.graph, b.run_data.graph
+    va, vb = a.run_data.values, b.run_data.values
+    assert ga.size() == gb.size() and va.size() == vb.size()
+    for k in range(12):
+        np.testing.assert_allclose(vb.atPose3(X(k)).matrix(), va.atPose3(X(k)).matrix(), atol=1e-9)
+    assert gb.error(va) == pytest.approx(ga.error(va), rel=1e-9)
+    assert gb.error(vb) == pytest.approx(ga.error(vb), rel=1e-9)
+
+
+def test_fused_loop_not_used_with_robust_kernel_or_constraints():
+    from georef_fg.estimators.graph import fast_window
+
+    scene = make_scene(K=3)
+    assert fast_window.applies(make_ctx(scene, make_config()))
+    assert not fast_window.applies(make_ctx(scene, make_config(robust_kernel="huber")))
+    assert not fast_window.applies(make_ctx(scene, make_config(robust_pose_prior=True)))
+    f = ISAM2Filter()
+    f.run(scene.epochs, make_ctx(scene, make_config(robust_kernel="huber")))
+    assert not isinstance(f.run_data, fast_window.FastRun)
+
+
+def test_fused_loop_failure_becomes_incomplete_result(monkeypatch):
+    """A zero pivot inside the fused update at epoch 3: EstimationError naming epoch and variable, the epochs
+    before kept, complete False."""
+    from georef_fg.estimators.graph import fast_window
+
+    scene = make_scene(K=6)
+    ctx = make_ctx(scene, make_config())
+    orig = fast_window._k.window_epoch
+    calls = []
+
+    def broken(p, *args):
+        out = orig(p, *args)
+        calls.append(1)
+        return (*out[:-1], 18) if len(calls) == 4 else out    # epoch 3: the first pivot of V(3)
+
+    monkeypatch.setattr(fast_window._k, "window_epoch", broken)
+    f = ISAM2Filter(fused=True)
+    res = f.run(scene.epochs, ctx)
+    assert isinstance(f.run_data, fast_window.FastRun)
+    assert not res.complete and res.epochs == 3
+    msg = res.diagnostics["error"]
+    assert "epoch 3" in msg and "v3" in msg and "Indeterminant" in msg
+    assert res.diagnostics["smoothed"].epochs == 3

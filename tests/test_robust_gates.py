@@ -186,6 +186,30 @@ def test_consensus_keeps_consistent_facades_and_needs_a_covariance():
     assert facade_consensus(asg, pose, small, ALLOW, 3.0, 10)[1].dropped_facades == ("west",)
 
 
+def test_consensus_prediction_alone_drops_a_facade_only_in_front():
+    """One transverse wall ("north", y = 20, facing the sensor) is the only facade along y; the prediction is
+    precise (1 cm) but 0.4 m off along y. Wall points IN FRONT of the predicted wall (prediction 0.4 m south)
+    may be an occluder: the prediction wins, the wall is dropped. Points BEHIND it (prediction 0.4 m north)
+    cannot be an occluder: with the prediction uncertain by the generalisation allowance (0.15 m) and no other
+    facade along y the wall is kept and the correction follows it (dx_y = -0.4 m: the one-facade least squares
+    with the inflated prior gives at most 0.4 (1 - w), w the prior's share, here < 2 %)."""
+    asg, _ = _street_assignment(0.0)
+    asg = select_planes(asg, np.array([pid != "south" for pid in asg.plane_ids]))
+    small = np.diag([0.01 ** 2] * 3 + [np.radians(0.01) ** 2] * 3)
+    keep, st = facade_consensus(asg, Pose(np.array([0.0, -0.4, 0.0]), np.zeros(3)), small, ALLOW, 3.0, 10)
+    assert st.dropped_facades == ("north",)
+    assert st.offsets_m["north"] == pytest.approx(0.4, abs=0.02)      # in front: towards the sensor
+    keep, st = facade_consensus(asg, Pose(np.array([0.0, 0.4, 0.0]), np.zeros(3)), small, ALLOW, 3.0, 10)
+    assert keep.all() and st.dropped_facades == ()
+    # the final correction (with the precise prior) is the information-weighted compromise; the kept wall
+    # pulls it towards -0.4 m: 15 points of sigma 0.2 m capped to 10 (information 250 m^-2) vs 1e4 m^-2
+    w = 250.0 / (250.0 + 1e4)
+    assert st.dx[1] == pytest.approx(-0.4 * w, abs=0.003)
+    # the moved big facade with the wall points BEHIND its model plane is still outvoted by the east walls
+    asg2, pose2 = _street_assignment(0.5)
+    assert facade_consensus(asg2, pose2, small, ALLOW, 3.0, 10)[1].dropped_facades == ("west",)
+
+
 def test_select_planes_and_wrapper():
     asg, pose = _street_assignment(0.5)
     keep = np.array([False, True, False, True, True, True, True])

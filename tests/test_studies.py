@@ -55,6 +55,7 @@ def test_study_validation_and_seeds(tmp_path):
     seeds = study.seeds()
     expect = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(7).spawn(3)]
     assert seeds == expect and len(set(seeds)) == 3
+    assert study.seeds(2) == seeds[:2]                     # --realisations N: the first N of the study's seeds
     sweep = STUDY + '\n[sweeps]\n"estimation.assignment.gate_k_sigma" = [2.0, 3.0]\n'
     s2 = load_study(_write(tmp_path, sweep))
     assert [v.name for v in s2.variants] == ["base__gate_k_sigma=2.0", "base__gate_k_sigma=3.0",
@@ -389,3 +390,138 @@ def test_identical_runs_are_run_once(tmp_path):
         assert a["swept.estimation.measurement.sigma_ls_model_m"] == 0.2
         assert b["swept.estimation.measurement.sigma_ls_dtm_m"] == 0.3
         assert "swept.estimation.measurement.sigma_ls_model_m" not in b
+
+
+# ------------------------------------------------------------------------------------ crashing workers
+def _square_or_die(x: int) -> int:
+    if x == 3:
+        os.kill(os.getpid(), signal.SIGSEGV)
+    if x == 4:
+        raise ValueError("four")
+    return x * x
+
+
+def test_crash_safe_pool_fails_only_the_dead_workers_task():
+    """A worker that dies (SIGSEGV) fails its own future with WorkerCrashed (exit code -11); the other tasks,
+    exceptions included, come back as from any executor, and the pool goes on with a new worker."""
+    from georef_fg.studies.pool import CrashSafePool, WorkerCrashed
+
+    with CrashSafePool(max_workers=2) as pool:
+        futs = {x: pool.submit(_square_or_die, x) for x in range(8)}
+        out = {}
+        for x, f in futs.items():
+            try:
+                out[x] = f.result(timeout=120)
+            except Exception as e:  # noqa: BLE001
+                out[x] = e
+        assert isinstance(out[3], WorkerCrashed) and out[3].exitcode == -signal.SIGSEGV
+        assert "SIGSEGV" in str(out[3])
+        assert isinstance(out[4], ValueError) and str(out[4]) == "four"
+        assert {x: v for x, v in out.items() if x not in (3, 4)} == {x: x * x for x in (0, 1, 2, 5, 6, 7)}
+        assert pool.crashes == 1
+        assert pool.submit(_square_or_die, 9).result(timeout=60) == 81     # still usable after the crash
+
+
+def test_start_attempt_charges_the_running_estimator(tmp_path):
+    """Each start after an interrupted one charges the first estimator without a completion record; the
+    second charge leaves it out, and the following estimators are charged from then on."""
+    from georef_fg.studies.runner import ATTEMPTS_FILE, start_attempt
+
+    task = {"task_dir": str(tmp_path / "t"), "estimators": ["lkf", "iekf", "isam2"], "variant": "v",
+            "realisation": 0}
+    ck = tmp_path / "t" / ".checkpoints"
+    a1 = start_attempt(task)
+    assert a1 == {"attempt": 1, "pid": os.getpid(), "previous_interrupted_in": None, "interrupted_in": {},
+                  "skipped": []}
+    ck.mkdir(parents=True)
+    (ck / "lkf.json").write_text("{}")                    # lkf finished, then the worker died in iekf
+    a2 = start_attempt(task)
+    assert a2["previous_interrupted_in"] == "iekf" and a2["interrupted_in"] == {"iekf": 1} and not a2["skipped"]
+    a3 = start_attempt(task)                              # died in iekf again
+    assert a3["interrupted_in"] == {"iekf": 2} and a3["skipped"] == ["iekf"]
+    a4 = start_attempt(task)                              # then in isam2 (iekf is left out)
+    assert a4["previous_interrupted_in"] == "isam2" and a4["skipped"] == ["iekf"]
+    assert a4["interrupted_in"] == {"iekf": 2, "isam2": 1} and a4["attempt"] == 4
+    assert len(json.loads((tmp_path / "t" / ATTEMPTS_FILE).read_text())) == 4
+
+
+CRASH_SITE = '''
+import os
+if os.environ.get("GEOREF_FG_TEST_CRASH_IEKF"):
+    import signal
+    from georef_fg.estimators import registry
+    from georef_fg.estimators.iekf import IEKF
+
+    class CrashingIEKF(IEKF):
+        """The IEKF, except that it kills its process (SIGSEGV) when sigma_ls_model_m is 0.1 (variant tight)."""
+        def run(self, epochs, ctx, progress=None):
+            if ctx.config.measurement.sigma_ls_model_m == 0.1:
+                os.kill(os.getpid(), signal.SIGSEGV)
+            return super().run(epochs, ctx, progress=progress)
+
+    registry.ESTIMATORS["iekf"] = "sitecustomize:CrashingIEKF"
+'''
+
+
+@pytest.mark.slow
+def test_study_survives_an_estimator_that_kills_its_worker(pool_run, tmp_path, monkeypatch):
+    """An estimator that segfaults its worker process in every task of one variant: the process pool
+    replaces the worker and submits the task again; the task keeps the estimators that finished (lkf), the
+    second death in iekf leaves iekf out (a row with the error), and every other number is the plain run's."""
+    from georef_fg.studies.outputs import estimator_errors
+    from georef_fg.studies.runner import CRASH_LIMIT
+
+    study, res = pool_run
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(CRASH_SITE)    # imported at start-up by the spawned workers
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv("GEOREF_FG_TEST_CRASH_IEKF", "1")
+    out = tmp_path / "out"
+    _copy_datasets(res.out_dir, out)
+    with make_executor(workers=2) as ex:
+        res5 = run_study(study, out, ex)
+        assert ex.crashes == 3 * CRASH_LIMIT                 # 3 tight tasks, each killed twice in iekf
+    assert not res5.failed and res5.executed == 6
+    plain = {(r["variant"], r["seed"], r["estimator"]): r for r in res.rows}
+    got = {(r["variant"], r["seed"], r["estimator"]): r for r in res5.rows}
+    assert got.keys() == plain.keys()
+    for k, r in got.items():
+        if k[0] == "tight" and k[2] == "iekf":
+            assert r["error"].startswith("left out: the task's worker process died") and r["rmse_3d"] is None
+        else:
+            assert r["error"] is None
+            assert [r[m] for m in NUMBERS] == [plain[k][m] for m in NUMBERS], k
+    assert estimator_errors(res5.rows) == {("iekf", "left out: the task's worker process died (or the study "
+                                                    "was stopped) # times while running iekf"): 3}
+    for t in _tasks(out):
+        tight = t["task"]["variant"] == "tight"
+        assert t["attempt"] == (1 + CRASH_LIMIT if tight else 1)
+        assert t["interrupted_in"] == ({"iekf": CRASH_LIMIT} if tight else {})
+    lkf_runs = [t for t in _tasks(out) if t["task"]["variant"] == "tight"]
+    assert all(t["timings"]["estimators"]["lkf"] > 0 for t in lkf_runs)
+
+
+def _sleep(s: float) -> float:
+    time.sleep(s)
+    return s
+
+
+def test_crash_safe_pool_stops_its_workers_on_an_exception():
+    """Leaving the pool by an exception (e.g. Ctrl-C) kills the busy workers and cancels what is queued
+    instead of waiting for them."""
+    from georef_fg.studies.pool import CrashSafePool
+
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        with CrashSafePool(max_workers=1) as pool:
+            running = pool.submit(_sleep, 60.0)
+            queued = pool.submit(_sleep, 60.0)
+            while not running.running():
+                time.sleep(0.05)
+            time.sleep(1.0)                               # the worker has started the task
+            raise KeyboardInterrupt
+    assert time.monotonic() - t0 < 30
+    assert queued.cancelled()
+    assert running.done() and not running.cancelled()
+    assert "died" in str(running.exception())

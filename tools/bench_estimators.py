@@ -7,9 +7,9 @@
 Each (seed, repeat) runs the full pipeline (georef_fg.pipeline.run) on the simulated dataset (simulated once per
 seed, cached in results/.cache). Printed per estimator: median and min wall time (s, including assignment),
 median real-time factor (data duration / wall time), RMSE east/north/up/3-D (cm, median over runs) against the
-laser-tracker reference, NEES share. Ratios (iekf/lkf, isam2/iekf, smoother/iekf, ...) are formed per run from
-numbers measured in that same run, then the median is taken. Preprocessing (read + subsample) is reported
-separately. JSON with every run's numbers goes to --json.
+laser-tracker reference, NEES share. Ratios (iekf/lkf, isam2/iekf, smoother/iekf, smoother/isam2, ...) are formed
+per run from numbers measured in that same run, then the median is taken. Preprocessing (read + subsample) is
+reported separately. JSON with every run's numbers goes to --json.
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ from georef_fg.errors import GeorefError  # noqa: E402
 
 AXES = ("east", "north", "up", "3d")
 RATIO_PAIRS = (("iekf", "lkf"), ("isam2", "iekf"), ("smoother", "iekf"), ("fixed-lag", "iekf"),
-               ("isam2-smoothed", "isam2"), ("iekf", "pose"))
+               ("smoother", "isam2"), ("fixed-lag", "isam2"), ("isam2-smoothed", "isam2"), ("iekf", "pose"))
 
 
 def _median(xs):

@@ -1,8 +1,13 @@
 #!/usr/bin/env python
 """Robustness bench (issue 8, Must-show 1 and 2): urban canyon (artificial pose), clean vs faulted.
 
-    .venv/bin/python tools/bench_robustness.py [--epochs 1500] [--estimators smoother,iekf,isam2] \
-        [--json results/bench_robustness.json]
+    .venv/bin/python tools/bench_robustness.py [--epochs 1500 | 0 = all 2482] [--estimators smoother,iekf,isam2] \
+        [--seeds 20201,1,2] [--datasets faulted_facade,faulted,oracle,burst] [--settings non-robust,robust] \
+        [--out results/rb_x] [--json results/bench_robustness.json]
+
+--seeds re-simulates every dataset with each simulation seed (world, clutter panels, noise and pose information
+all change; the scenario files' own seed is 20201); the table has one block per seed. --datasets / --settings
+select a subset (the clean dataset is always run: it is what the rises are relative to).
 
 Datasets (simulated once, cached in results/.cache; same seed, world, trajectory and scans):
   clean          scenarios/urban_canyon_artificial.toml
@@ -82,73 +87,93 @@ def without_clutter(faulted, clean):
     return out
 
 
-def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str, out_root: Path) -> dict:
+def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str, out_root: Path,
+          seeds: list[int] | None = None, datasets: list[str] | None = None,
+          setting_names: list[str] | None = None) -> dict:
+    """All runs; seeds None: each scenario's own seed (20201); datasets / setting_names None: all."""
     import numpy as np
 
     from georef_fg.io.dataset import load_dataset
     from georef_fg.pipeline import git_revision, run, simulate_cached
     from georef_fg.sim.config import load_scenario
 
-    settings = {}
+    wanted = set(datasets or ("clean", "faulted", "oracle", "faulted_facade", "burst"))
+    wanted.add("clean")
+    if "oracle" in wanted:
+        wanted.add("faulted")
+    sc0 = load_scenario(SCENARIOS["clean"])
+    seeds = list(seeds) if seeds else [sc0.seed]
+    all_settings = {"non-robust": sc0.estimation,
+                    "kernels": robust_config(sc0.estimation, gate_k, kernel, gates=False),
+                    "robust": robust_config(sc0.estimation, gate_k, kernel)}
+    settings = {k: v for k, v in all_settings.items() if setting_names is None or k in setting_names}
     clutter: dict = {}
     runs: dict = {}
     positions: dict = {}
-    datasets = {}
-    for ds_name, scen in SCENARIOS.items():
-        sc = load_scenario(scen)
-        settings.setdefault("non-robust", sc.estimation)
-        settings.setdefault("kernels", robust_config(sc.estimation, gate_k, kernel, gates=False))
-        settings.setdefault("robust", robust_config(sc.estimation, gate_k, kernel))
-        ds_path = simulate_cached(scen, REPO / "results" / ".cache", epochs=epochs, progress=False)
-        dataset = load_dataset(ds_path, epochs=epochs)
-        fm = (dataset.metadata or {}).get("faults") or {}
-        if fm.get("clutter_share"):
-            clutter[ds_name] = {k: fm.get(k) for k in ("clutter_kind", "clutter_share", "clutter_share_of",
-                                                        "clutter_share_written", "clutter_coverage")}
-        datasets[ds_name] = (dataset, ds_path, sc, scen)
-        if ds_name == "faulted":
-            oracle = without_clutter(dataset, datasets["clean"][0])
-            if oracle is not None:
-                datasets["oracle"] = (oracle, ds_path, sc, scen)
-    for ds_name, (dataset, ds_path, sc, scen) in datasets.items():
-        for st_name, cfg in settings.items():
-            t0 = time.perf_counter()
-            res = run(dataset, cfg, estimators, out_root / f"{ds_name}-{st_name}", epochs=epochs, progress=False,
-                      dataset_path=ds_path, seed=sc.seed, source=scen)
-            for name in estimators:
-                e = res.summary["estimators"].get(name, {})
-                runs[(ds_name, st_name, name)] = {"rmse_3d_m": (e.get("rmse_m") or {}).get("3d"),
-                                                  "rmse_m": e.get("rmse_m"), "runtime_s": e.get("runtime_s"),
-                                                  "error": e.get("error"),
-                                                  "mean_assigned_points": e.get("mean_assigned_points")}
-                if name in res.results:
-                    positions[(ds_name, st_name, name)] = (res.results[name].times_s,
-                                                           res.results[name].positions)
-            print(f"{ds_name}/{st_name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    for seed in seeds:
+        datasets_s = {}
+        for ds_name, scen in SCENARIOS.items():
+            if ds_name not in wanted:
+                continue
+            sc = load_scenario(scen)
+            ds_path = simulate_cached(scen, REPO / "results" / ".cache", epochs=epochs, seed=seed, progress=False)
+            dataset = load_dataset(ds_path, epochs=epochs)
+            fm = (dataset.metadata or {}).get("faults") or {}
+            if fm.get("clutter_share"):
+                clutter[f"{ds_name}/{seed}"] = {k: fm.get(k) for k in (
+                    "clutter_kind", "clutter_share", "clutter_share_of", "clutter_share_written",
+                    "clutter_coverage")}
+            datasets_s[ds_name] = (dataset, ds_path, sc, scen)
+            if ds_name == "faulted" and "oracle" in wanted:
+                oracle = without_clutter(dataset, datasets_s["clean"][0])
+                if oracle is not None:
+                    datasets_s["oracle"] = (oracle, ds_path, sc, scen)
+        for ds_name, (dataset, ds_path, sc, scen) in datasets_s.items():
+            if datasets and ds_name not in datasets and ds_name != "clean":
+                continue
+            for st_name, cfg in settings.items():
+                t0 = time.perf_counter()
+                res = run(dataset, cfg, estimators, out_root / f"s{seed}-{ds_name}-{st_name}", epochs=epochs,
+                          progress=False, dataset_path=ds_path, seed=seed, source=scen)
+                for name in estimators:
+                    e = res.summary["estimators"].get(name, {})
+                    runs[(seed, ds_name, st_name, name)] = {
+                        "rmse_3d_m": (e.get("rmse_m") or {}).get("3d"), "rmse_m": e.get("rmse_m"),
+                        "runtime_s": e.get("runtime_s"), "error": e.get("error"),
+                        "mean_assigned_points": e.get("mean_assigned_points")}
+                    if name in res.results:
+                        positions[(seed, ds_name, st_name, name)] = (res.results[name].times_s,
+                                                                     res.results[name].positions)
+                print(f"seed {seed} {ds_name}/{st_name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     burst = load_scenario(SCENARIOS["burst"]).simulation.faults
     table = []
-    for st_name in settings:
-        for name in estimators:
-            c = runs[("clean", st_name, name)]
-            row = {"estimator": name, "setting": st_name, "rmse_clean_m": c["rmse_3d_m"], "burst_max_dev_m": None,
-                   "burst_max_dev_after_start_m": None}
-            for key, _ in FAULTED:
-                f = runs.get((key, st_name, name), {}).get("rmse_3d_m")
-                row[f"rmse_{key}_m"] = f
-                row[f"rise_{key}_percent"] = (100.0 * (f / c["rmse_3d_m"] - 1.0)
-                                              if c["rmse_3d_m"] and f is not None else None)
-            pc, pb = positions.get(("clean", st_name, name)), positions.get(("burst", st_name, name))
-            if pc is not None and pb is not None and pc[1].shape == pb[1].shape:
-                dev = np.linalg.norm(pb[1] - pc[1], axis=1)
-                row["burst_max_dev_m"] = float(dev.max())
-                after = pc[0] >= burst.pose_outlier_start_s
-                row["burst_max_dev_after_start_m"] = float(dev[after].max()) if after.any() else None
-            table.append(row)
+    for seed in seeds:
+        for st_name in settings:
+            for name in estimators:
+                c = runs.get((seed, "clean", st_name, name))
+                if c is None:
+                    continue
+                row = {"seed": seed, "estimator": name, "setting": st_name, "rmse_clean_m": c["rmse_3d_m"],
+                       "burst_max_dev_m": None, "burst_max_dev_after_start_m": None}
+                for key, _ in FAULTED:
+                    f = runs.get((seed, key, st_name, name), {}).get("rmse_3d_m")
+                    row[f"rmse_{key}_m"] = f
+                    row[f"rise_{key}_percent"] = (100.0 * (f / c["rmse_3d_m"] - 1.0)
+                                                  if c["rmse_3d_m"] and f is not None else None)
+                pc = positions.get((seed, "clean", st_name, name))
+                pb = positions.get((seed, "burst", st_name, name))
+                if pc is not None and pb is not None and pc[1].shape == pb[1].shape:
+                    dev = np.linalg.norm(pb[1] - pc[1], axis=1)
+                    row["burst_max_dev_m"] = float(dev.max())
+                    after = pc[0] >= burst.pose_outlier_start_s
+                    row["burst_max_dev_after_start_m"] = float(dev[after].max()) if after.any() else None
+                table.append(row)
     return {"epochs": epochs, "estimators": estimators, "gate_k": gate_k, "robust_kernel": kernel,
-            "clutter": clutter,
+            "seeds": seeds, "clutter": clutter,
             "git_revision": git_revision(), "scenarios": {k: str(v) for k, v in SCENARIOS.items()},
             "burst": burst.model_dump(mode="json"),
-            "runs": [{"dataset": k[0], "setting": k[1], "estimator": k[2], **v} for k, v in runs.items()],
+            "runs": [{"seed": k[0], "dataset": k[1], "setting": k[2], "estimator": k[3], **v}
+                     for k, v in runs.items()],
             "table": table}
 
 
@@ -159,7 +184,7 @@ def format_table(result: dict) -> str:
     def cm(v):
         return f(None if v is None else 100 * v, ".2f")
 
-    head = f"{'estimator':<10}{'setting':<12}{'clean cm':>9}"
+    head = f"{'seed':<7}{'estimator':<10}{'setting':<12}{'clean cm':>9}"
     for _, label in FAULTED:
         head += f"{label + ' cm':>14}{'rise %':>9}"
     head += f"{'burst max dev cm':>18}"
@@ -167,9 +192,10 @@ def format_table(result: dict) -> str:
              f"{result['burst']['pose_outlier_m']} m for {result['burst']['pose_outlier_duration_s']} s at "
              f"{result['burst']['pose_outlier_start_s']} s"]
     names = {"faulted": "fault", "faulted_facade": "fault-wall"}
-    for key, cl in (result.get("clutter") or {}).items():
+    for key_seed, cl in (result.get("clutter") or {}).items():
+        key, seed = key_seed.split("/")
         share = cl.get("clutter_share_written")
-        lines.append(f"  {names.get(key, key)}: {Path(result['scenarios'][key]).name}, clutter "
+        lines.append(f"  {names.get(key, key)} seed {seed}: {Path(result['scenarios'][key]).name}, clutter "
                      f"{cl.get('clutter_kind')} {cl.get('clutter_share')} of {cl.get('clutter_share_of')} -> "
                      f"{'-' if share is None else format(100 * share, '.1f')} % of all points written, "
                      f"wall coverage {f(cl.get('clutter_coverage'), '.3f')}; + facade UC_W00_wall0 moved 0.5 m")
@@ -177,7 +203,7 @@ def format_table(result: dict) -> str:
                  "filter keeps)")
     lines += [head, "-" * len(head)]
     for r in result["table"]:
-        line = f"{r['estimator']:<10}{r['setting']:<12}{cm(r['rmse_clean_m']):>9}"
+        line = f"{r['seed']:<7}{r['estimator']:<10}{r['setting']:<12}{cm(r['rmse_clean_m']):>9}"
         for key, _ in FAULTED:
             line += f"{cm(r.get(f'rmse_{key}_m')):>14}{f(r.get(f'rise_{key}_percent'), '+.1f'):>9}"
         line += f"{cm(r['burst_max_dev_m']):>18}"
@@ -187,7 +213,12 @@ def format_table(result: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--epochs", type=int, default=1500, help="epochs per run (burst at 10-11 s needs > 1100)")
+    ap.add_argument("--epochs", type=int, default=1500,
+                    help="epochs per run (burst at 10-11 s needs > 1100; 0: all 2482)")
+    ap.add_argument("--seeds", default="", help="comma-separated simulation seeds (default: the scenarios' 20201)")
+    ap.add_argument("--datasets", default="",
+                    help="comma-separated subset of clean,faulted,oracle,faulted_facade,burst (default: all)")
+    ap.add_argument("--settings", default="", help="comma-separated subset of non-robust,kernels,robust")
     ap.add_argument("--estimators", default="smoother,iekf,isam2")
     ap.add_argument("--gate-k", type=float, default=3.0, help="IEKF innovation gate (robust setting)")
     ap.add_argument("--kernel", default="huber", choices=("huber", "cauchy"))
@@ -198,11 +229,15 @@ def main(argv: list[str] | None = None) -> int:
     ests = [e.strip() for e in a.estimators.split(",") if e.strip()]
     if a.faulted is not None:
         SCENARIOS["faulted"] = a.faulted.resolve()
+    kw = {"seeds": [int(v) for v in a.seeds.split(",") if v.strip()] or None,
+          "datasets": [v.strip() for v in a.datasets.split(",") if v.strip()] or None,
+          "setting_names": [v.strip() for v in a.settings.split(",") if v.strip()] or None}
+    epochs = a.epochs or None
     if a.out is None:
         with tempfile.TemporaryDirectory(prefix="bench_robustness_") as tmp:
-            result = bench(ests, a.epochs, a.gate_k, a.kernel, Path(tmp))
+            result = bench(ests, epochs, a.gate_k, a.kernel, Path(tmp), **kw)
     else:
-        result = bench(ests, a.epochs, a.gate_k, a.kernel, a.out)
+        result = bench(ests, epochs, a.gate_k, a.kernel, a.out, **kw)
     text = format_table(result)
     print(text)
     result["table_text"] = text

@@ -1,8 +1,11 @@
 """The fixed-lag smoother (registry name ``fixed-lag``): iSAM2 fixed-lag smoothing, lag graph.fixed_lag_s.
 
 Backend (graph.incremental): "lag", gtsam.ISAM2 with the variables older than the lag marginalised
-(marginalizeLeaves) and a chronological elimination ordering; "ifls", gtsam.IncrementalFixedLagSmoother (same
-graph and marginalisation, kept as the reference; its ordering makes an update cost ~ the window length).
+(marginalizeLeaves) and a chronological elimination ordering (constrainedKeys per update, planes last:
+graph.incremental.LagSmoother); "ifls", gtsam.IncrementalFixedLagSmoother (same graph and marginalisation, the
+same results to round-off, kept as the reference; its ordering makes an update cost ~ the window length, and
+with a constraint plane, which is linked to every state of the window, it re-eliminates the whole window every
+update: docs/decisions.md #20).
 
 The same epoch loop as the iSAM2 filter (georef_fg.estimators.graph.incremental), with variables older than the
 lag marginalised. Output per epoch: its pose and marginal just before it leaves the lag window (it has then

@@ -8,9 +8,12 @@ pose is not converged (counted in ``iterations``); the newest pose's estimate an
 Backend (graph.incremental): by default the "window" filter - the previous and the newest state are the variables,
 all older information is one marginal factor on the previous state (explicit marginalisation; the previous state
 held at its filtered linearisation point, the IEKF's information flow; iSAM2's relinearisation rules) - constant
-cost per epoch. ``ISAM2Filter(full_history=True)`` keeps every epoch in one gtsam.ISAM2 (past poses held at
-their filtered linearisation point, the same filtered states): its update cost grows with the chain
-(ECOSYSTEM.md). ``backend="ifls"``: gtsam.IncrementalFixedLagSmoother with a lag of 1.5 epoch intervals (the
+cost per epoch. Without robust kernels and constraint facades (the common case) the window runs as the fused
+numba loop of graph.fast_window (no gtsam object per epoch; the same numbers as the gtsam-based loop of
+graph.incremental to ~1e-12 m, which runs otherwise and with ``fused=False``); its factor graph is made only when
+asked for (IncrementalRun.graph). ``ISAM2Filter(full_history=True)`` keeps every epoch in one gtsam.ISAM2 (past
+poses held at their filtered linearisation point, the same filtered states): its update cost grows with the
+chain (ECOSYSTEM.md). ``backend="ifls"``: gtsam.IncrementalFixedLagSmoother with a lag of 1.5 epoch intervals (the
 previous state is marginalised one epoch after the motion factor linked it to the new one).
 
 diagnostics["smoothed"] ("isam2-smoothed"): the full-history iSAM2's own solution (calculateBestEstimate) or,
@@ -28,7 +31,9 @@ from typing import Sequence
 
 import numpy as np
 
+from georef_fg._numba import use_kernels
 from georef_fg.estimators.base import Epoch, EstimationContext, EstimationResult, ProgressCallback
+from georef_fg.estimators.graph import fast_window
 from georef_fg.estimators.graph.batch import optimize, trajectory_result
 from georef_fg.estimators.graph.builder import make_result
 from georef_fg.estimators.graph.incremental import FullISAM2, IncrementalRun, run_incremental
@@ -37,6 +42,11 @@ from georef_fg.estimators.graph.plane_output import constraint_plane_diagnostics
 from georef_fg.estimators.graph.robust_weights import count_graph
 
 log = logging.getLogger(__name__)
+
+#: the "window" backend runs the fused numba loop (graph.fast_window) when the configuration allows it (no
+#: robust kernel, no constraint facades) and numba is importable; False: the gtsam-based reference loop
+#: (graph.incremental) always
+FUSED_WINDOW = True
 
 #: lag of the "ifls" / "lag" backends in epoch intervals: the previous state stays while the new epoch is iterated
 #: (marginalising it in the same update breaks the iterations; measured against the Kalman filter)
@@ -48,18 +58,26 @@ class ISAM2Filter:
 
     name = "isam2"
 
-    def __init__(self, full_history: bool = False, smoothed: bool = True, backend: str | None = None) -> None:
+    def __init__(self, full_history: bool = False, smoothed: bool = True, backend: str | None = None,
+                 fused: bool | None = None) -> None:
         self.full_history = full_history
         self.backend = backend or ("isam2" if full_history else "window")   # graph.incremental.BACKENDS
         self.want_smoothed = smoothed
+        # "window": the fused loop (graph.fast_window) where it applies; False: always the reference loop
+        self.fused = (FUSED_WINDOW and use_kernels(None)) if fused is None else bool(fused)
+        if self.fused and self.backend == "window" and use_kernels(None):
+            fast_window.warm_up()           # JIT compile / cache load here, not inside the timed run()
         self.final_relinearizations = 3
         self.run_data: IncrementalRun | None = None   # kept after run() (tests, the batch smoother)
 
     def run(self, epochs: Sequence[Epoch], ctx: EstimationContext,
             progress: ProgressCallback | None = None) -> EstimationResult:
         lag = FILTER_LAG_EPOCHS * float(ctx.dt_s) if self.backend in ("lag", "ifls") else None
-        r = self.run_data = run_incremental(epochs, ctx, lag, self.name, progress,
-                                            keep_factors=self.backend != "isam2", backend=self.backend)
+        if self.backend == "window" and self.fused and fast_window.applies(ctx):
+            r = self.run_data = fast_window.run_window(epochs, ctx, self.name, progress, keep_factors=True)
+        else:
+            r = self.run_data = run_incremental(epochs, ctx, lag, self.name, progress,
+                                                keep_factors=self.backend != "isam2", backend=self.backend)
         K = len(r.filtered)
         complete = r.error is None and K == len(epochs)
         diagnostics: dict = {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int),
@@ -93,8 +111,10 @@ class ISAM2Filter:
 
             sol, _ = solve_filter_run(r, epochs, ctx)      # the batch smoother's vectorised first round
             K = len(r.records)
-            return trajectory_result("isam2-smoothed", r.graph, sol.values, r.records, r.runtime_s, complete,
-                                     diagnostics=self._counts(r.graph, sol.values, r),
+            # (the fused loop's graph is made only on request: not needed here, no robust factors to count)
+            graph = None if isinstance(r, fast_window.FastRun) else r.graph
+            return trajectory_result("isam2-smoothed", graph, sol.values, r.records, r.runtime_s, complete,
+                                     diagnostics=self._counts(graph, sol.values, r),
                                      marginals=[sol.marginal(X(k)) for k in range(K)])
         values = optimize(r.graph, r.values)
         return trajectory_result("isam2-smoothed", r.graph, values, r.records, r.runtime_s, complete,

@@ -11,7 +11,9 @@
    vectorised (one 6x6 block per pose), the same rows as the builder's CustomFactors (tested).
 3. Re-assign every epoch with its smoothed pose and marginal covariance (from that Bayes tree); if the share of
    points whose plane changed is >= graph.smoother_assignment_change, rebuild the graph with the new assignment
-   and re-optimise (at most graph.smoother_max_rounds rounds).
+   and re-optimise (at most graph.smoother_max_rounds rounds). The epochs are re-assigned on two threads
+   (assign_threads: the fused-kernel PlaneAssigner only; its kernels release the GIL), change counts included:
+   the same calls as one after the other, the same result (tested).
 4. Marginal covariances of all poses (the same Bayes tree when the last round kept the graph), Pose3 tangent ->
    [t, theta Euler].
 
@@ -19,12 +21,15 @@
 one. diagnostics: assignment_change per round, rounds, filter_runtime_s, filter_reused (and
 filter_not_reused: why, when a filter was offered but not usable), gn_iterations, graph_passes, smoothing_s
 (all after the filter pass) and its split: optimise_s (with building the first round's graph), marginals_s,
-assign_s (re-assignment and assignment change), rebuild_s (the graphs of later rounds).
+assign_s (re-assignment and assignment change), rebuild_s (the graphs of later rounds); assign_threads.
 """
 from __future__ import annotations
 
 import logging
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any, Sequence
 
@@ -35,8 +40,8 @@ from georef_fg._numba import use_kernels
 from georef_fg.errors import EstimationError
 from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, EstimationResult, ProgressCallback
 from georef_fg.estimators.graph import batch_kernels as bk
-from georef_fg.estimators.graph.batch import (BatchProblem, EulerPriorBlocks, MotionBlocks, PointBlocks, solve,
-                                              trajectory_result)
+from georef_fg.estimators.graph.batch import (BatchProblem, BatchSolution, EulerPriorBlocks, MotionBlocks,
+                                              PointBlocks, solve, trajectory_result)
 from georef_fg.estimators.graph.builder import (GraphBuilder, describe_gtsam_error, make_result, pose_of,
                                                 record_of)
 from georef_fg.estimators.graph.incremental import IncrementalRun
@@ -115,13 +120,15 @@ class AssignmentTracker:
     hash table; numpy: sorted 64-bit hashes); an assignment becomes a dense plane label per point of the epoch
     (-1: not assigned), kept for the next round (whose `old` is this round's `new`), so a round costs one
     look-up per assigned point. Falls back to assignment_change when an assigned point is not one of the
-    epoch's or occurs twice (or, numpy path, two of the epoch's points share a hash)."""
+    epoch's or occurs twice (or, numpy path, two of the epoch's points share a hash). Thread-safe for calls on
+    distinct epochs (the plane numbering is shared, under a lock)."""
 
     def __init__(self, epochs: Sequence[Epoch], kernels: bool | None = None) -> None:
         self._epochs = list(epochs)
         self._index: list[tuple | None] = [None] * len(self._epochs)
         self._labels: list[np.ndarray | None] = [None] * len(self._epochs)
         self._ids: dict[str, int] = {}
+        self._ids_lock = threading.Lock()
         self._kernels = use_kernels(kernels)
 
     def _points(self, k: int) -> tuple:
@@ -143,7 +150,8 @@ class AssignmentTracker:
         if idx[0] == "none":
             return None
         ids = self._ids
-        per_plane = np.array([ids.setdefault(p, len(ids)) for p in asg.plane_ids], dtype=np.int64)
+        with self._ids_lock:
+            per_plane = np.array([ids.setdefault(p, len(ids)) for p in asg.plane_ids], dtype=np.int64)
         labels = per_plane[np.asarray(asg.plane_index, dtype=np.int64)] if per_plane.size else \
             np.zeros(asg.n_points, dtype=np.int64)
         bits = np.ascontiguousarray(asg.points_b, dtype=float).reshape(-1, 3).view(np.uint64)
@@ -270,6 +278,64 @@ def _inner_assigner(a: Any) -> Any:
     return a
 
 
+#: threads of the re-assignment rounds (at most the usable cores; 1: in the calling thread)
+ASSIGN_THREADS = 2
+#: threads only pay when an epoch's assignment is heavy (the courtyard's ~6000 subsampled VLP-16 points per epoch;
+#: measured: 2 threads cut the courtyard re-assignment 4.67 -> 3.05 s, but made the canyon's ~1000-point epochs
+#: slower, 1.73 -> 2.21 s, from thread hand-over and GIL contention with the marginals)
+THREAD_MIN_MEDIAN_POINTS = 3000
+
+
+def assign_threads(assigner: Any, epochs: Sequence[Epoch] | None = None) -> int:
+    """How many threads may re-assign epochs at the same time with `assigner`: ASSIGN_THREADS (capped by the
+    usable cores) when it is the fused-kernel PlaneAssigner (FusedAssigner.assign is thread-safe and its kernels
+    release the GIL), seen through the pipeline's RecordingAssigner only (per-epoch records, no shared
+    result); 1 for any other assigner (stage-wise path, consensus or other wrappers: not known to be
+    thread-safe). With `epochs`: 1 when their median number of points is below THREAD_MIN_MEDIAN_POINTS."""
+    from georef_fg.objectspace.assignment import PlaneAssigner
+    from georef_fg.pipeline import RecordingAssigner
+
+    a = assigner
+    while type(a) is RecordingAssigner:
+        a = a.inner
+    if type(a) is not PlaneAssigner or getattr(a, "_fused", None) is None:
+        return 1
+    if epochs is not None and len(epochs) and \
+            float(np.median([len(ep.points_b) for ep in epochs])) < THREAD_MIN_MEDIAN_POINTS:
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):            # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(ASSIGN_THREADS, cores))
+
+
+def reassign(epochs: Sequence[Epoch], assigner: Any, sol: BatchSolution, old: Sequence[Assignment],
+             tracker: "AssignmentTracker", pool: ThreadPoolExecutor | None, marginals: list[np.ndarray],
+             tm: dict[str, float]):
+    """Iterator over (new Assignment, tracker.change(k, old[k], new)) of every epoch k, in epoch order: the
+    assignment with its smoothed pose X(k) in sol.values and marginal covariance sol.marginal(X(k)) (Pose3
+    tangent, converted to [t, theta Euler]; appended to `marginals`, their time added to tm["marginals_s"]).
+    With `pool`, the assigner calls and change counts run on its threads (the same calls, hence the same
+    results: each is a deterministic function of its inputs; the tracker is thread-safe for distinct epochs);
+    the marginals and poses are computed before (overlapping them with the workers measured no faster: both
+    need the GIL)."""
+    def inputs():
+        for k, ep in enumerate(epochs):
+            t = time.perf_counter()
+            m = sol.marginal(X(k))
+            tm["marginals_s"] += time.perf_counter() - t
+            marginals.append(m)
+            p = sol.values.atPose3(X(k))
+            yield k, ep.points_b, pose_of(p), tangent_cov_to_euler(m, p.rotation().matrix())
+
+    def one(inp):
+        a = assigner.assign(*inp[1:])
+        return a, tracker.change(inp[0], old[inp[0]], a)
+
+    return map(one, inputs()) if pool is None else pool.map(one, list(inputs()))
+
+
 def _same_initial(a, b) -> bool:
     return all(np.array_equal(np.asarray(x, float), np.asarray(y, float)) for x, y in (
         (a.pose.t, b.pose.t), (a.pose.theta, b.pose.theta), (a.velocity_mps, b.velocity_mps),
@@ -280,7 +346,7 @@ def filter_run_mismatch(r: IncrementalRun | None, epochs: Sequence[Epoch], ctx: 
     """Why a finished iSAM2 filter run cannot stand for this smoother's own filter pass (None: it can)."""
     if r is None:
         return "the filter has not run"
-    if r.graph is None or r.values is None or r.builder is None or len(r.assignments) != len(r.records):
+    if not r.kept_factors() or r.builder is None or len(r.assignments) != len(r.records):
         return "the filter kept no graph (full-history backend)"
     K = len(r.records)
     if K > len(epochs) or (K < len(epochs) and r.error is None):
@@ -362,6 +428,7 @@ class BatchSmoother:
         rounds = 0
         tm = {"optimise_s": 0.0, "marginals_s": 0.0, "assign_s": 0.0, "rebuild_s": 0.0}
         gn_its, passes = [], 0
+        pool: ThreadPoolExecutor | None = None
         try:
             t = time.perf_counter()
             sol, graph = solve_filter_run(r, eps, ctx)       # round 1: the filter's graph and assignment
@@ -371,23 +438,20 @@ class BatchSmoother:
             rounds = 1
             marg: list[np.ndarray] | None = None
             tracker: AssignmentTracker | None = None
+            n_threads = assign_threads(ctx.assigner, epochs) if gcfg.smoother_max_rounds > 1 else 1
+            pool = ThreadPoolExecutor(n_threads, thread_name_prefix="reassign") if n_threads > 1 else None
+            diagnostics["assign_threads"] = n_threads
             while rounds < gcfg.smoother_max_rounds:
                 t = time.perf_counter()
-                marg = [sol.marginal(X(k)) for k in range(K)]
-                tm["marginals_s"] += time.perf_counter() - t
-                t = time.perf_counter()
-                new_asg, n_changed, n_total = [], 0, 0
+                m0 = tm["marginals_s"]
+                new_asg, n_changed, n_total, marg = [], 0, 0, []
                 if tracker is None:
                     tracker = AssignmentTracker(eps)
-                for k, ep in enumerate(eps):
-                    p = sol.values.atPose3(X(k))
-                    cov = tangent_cov_to_euler(marg[k], p.rotation().matrix())
-                    a = ctx.assigner.assign(ep.points_b, pose_of(p), cov)
-                    c, n = tracker.change(k, assignments[k], a)
+                for a, (c, n) in reassign(eps, ctx.assigner, sol, assignments, tracker, pool, marg, tm):
                     n_changed += c
                     n_total += n
                     new_asg.append(a)
-                tm["assign_s"] += time.perf_counter() - t
+                tm["assign_s"] += time.perf_counter() - t - (tm["marginals_s"] - m0)
                 change = n_changed / max(n_total, 1)
                 changes.append(change)
                 if change < gcfg.smoother_assignment_change:
@@ -403,6 +467,9 @@ class BatchSmoother:
                 passes += sol.passes
                 marg = None
                 rounds += 1
+            if pool is not None:
+                pool.shutdown()
+                pool = None
             if marg is None:
                 t = time.perf_counter()
                 marg = [sol.marginal(X(k)) for k in range(K)]
@@ -427,4 +494,7 @@ class BatchSmoother:
             diagnostics["error"] = str(err)
             res = fres.__class__(**{**fres.__dict__, "name": self.name, "complete": False, "runtime_s": elapsed(),
                                     "diagnostics": diagnostics})
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
         return res

@@ -49,6 +49,11 @@ and over the assigned planes to name them):
    the pose is uncertain. sigma_LS_DTM is left out on purpose: it is the thesis's weight of the DTM rows
    (30 cm in the canyon), and k*30 cm = 90 cm would let the bodies of parked cars (0.3-1.5 m above the
    ground, often covering whole cells) into the ground planes whatever the pose.
+   **Cell-border buffer** (`dtm_cell_buffer_m`, 0 = off): a point whose plan-view distance to the border of its
+   cell is below the buffer is not assigned to the DTM (the grid structure of the DTM-assigned points in the
+   thesis's Fig. 5.16; near a border the cell's plane and the neighbour's differ most). The distance uses the
+   affine world xy -> (col, row) map of the grid (exact for a regular world grid; for a project grid within the
+   fit's deviation at the nodes, ~1e-4 cells for a 1 m grid over a few hundred metres).
 4. **Robust per-plane test.** Per plane, median m and MAD of the signed distances; reject
    |s_i - m| > mad_k * max(1.4826 MAD, MAD_SCALE_FLOOR_M, sigma_rot_i). The floor (1 cm) stops a
    near-noise-free plane (MAD ~ 0) from rejecting its own points for sub-centimetre differences.
@@ -844,6 +849,7 @@ class PlaneAssigner:
                 self._gstart = np.ascontiguousarray(cg.start, dtype=np.int32)
                 self._gfac = np.ascontiguousarray(cg.cell_facades, dtype=np.int64)
         self._dtm_quads = self._dtm_index() if self.dtm is not None else None
+        self._dtm_border = self._dtm_border_map() if self.dtm is not None and cfg.dtm_cell_buffer_m > 0 else None
         n_cells = int(getattr(self.dtm, "n_cells", 0)) if self.dtm is not None else 0
         if 0 < n_cells <= _PREFILL_CELLS:        # warm-up: all cell planes now (~0.1 s), not in the first epochs
             self._cell_planes(np.arange(n_cells))
@@ -882,6 +888,7 @@ class PlaneAssigner:
         else:
             rest = np.flatnonzero(label < 0)
             cid = np.asarray(self.dtm.cell_id(np.take(Pw[:, :2], rest, axis=0)), dtype=np.int64)
+        self._dtm_border_drop(np.take(Pw[:, :2], rest, axis=0), cid)
         _, cn, cd = self._cell_cache
         return int(_k.dtm_gate(Pw, Q, rest, cid, cn, cd, _EYE6 if C is None else C, E, C is not None,
                                float(cfg.dtm_gate_m), float(cfg.gate_k_sigma), float(cfg.max_gate_m), F, label,
@@ -971,6 +978,37 @@ class PlaneAssigner:
             other = np.flatnonzero(~sure)
             out[other] = np.asarray(self.dtm.cell_id(np.take(xy, other, axis=0)), dtype=np.int64)
         return out
+
+    def _dtm_border_map(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(A (2,2), b (2,), step (2,)) of the affine world xy -> fractional (col, row) map of the DTM grid,
+        [fc, fr] = xy @ A + b, and the world length (m) of one column / row step, for `_dtm_border_drop`
+        (a regular world grid: exact; a project grid: the affine fit of `_dtm_index`, within its deviation)."""
+        q = self._dtm_quads
+        if q is None:
+            r = float(self.dtm.resolution_m)
+            A, b = np.eye(2) / r, -np.array([self.dtm.x0, self.dtm.y0], dtype=float) / r
+        else:
+            A, b = np.asarray(q[0], dtype=float), np.asarray(q[1], dtype=float)
+        # distance (m) from a grid line fc = const is |dfc| / |grad fc| with grad fc = A[:, 0]
+        step = 1.0 / np.linalg.norm(A, axis=0)
+        buf = float(self.cfg.dtm_cell_buffer_m)
+        if not 2.0 * buf < float(step.min()):
+            raise ConfigError(f"dtm_cell_buffer_m = {buf} m leaves nothing of the DTM cells "
+                              f"({float(step.min()):.3g} m wide)", "estimation.assignment.dtm_cell_buffer_m")
+        return A.copy(), b.copy(), step
+
+    def _dtm_border_drop(self, xy: FloatArray, cid: np.ndarray) -> None:
+        """DTM cell-border buffer (module docstring, step 3): cid (N,) of points xy (N,2) set to -1 (no cell)
+        where the point lies less than dtm_cell_buffer_m (plan view) from its cell's border; in place."""
+        if self._dtm_border is None or not cid.size:
+            return
+        A, b, step = self._dtm_border
+        f = xy @ A
+        f += b
+        f -= np.floor(f)
+        np.minimum(f, 1.0 - f, out=f)
+        f *= step
+        cid[f.min(axis=1) < self.cfg.dtm_cell_buffer_m] = -1
 
     def _ambiguous(self, pw: FloatArray, q: FloatArray, f: np.ndarray, C: FloatArray | None, E: FloatArray,
                    mats: tuple[FloatArray, FloatArray] | None) -> np.ndarray:
@@ -1119,6 +1157,7 @@ class PlaneAssigner:
             rest = np.flatnonzero(label < 0)
             if rest.size:
                 cid = self._dtm_cell_id(np.take(Pw[:, :2], rest, axis=0))
+                self._dtm_border_drop(np.take(Pw[:, :2], rest, axis=0), cid)
                 ok = np.flatnonzero(cid >= 0)
                 rest, cid = rest[ok], cid[ok]
             if rest.size and direct:

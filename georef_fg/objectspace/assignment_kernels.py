@@ -958,7 +958,9 @@ class FusedAssigner:
     def applies(a) -> bool:
         """Whether the fused path covers this PlaneAssigner's configuration (else: the stage-wise path). Any
         opt-in stage of assign_with_stats the fused kernels do not contain (the occluder test of
-        robust_gates) keeps the stage-wise path (the facade consensus wraps the assigner: no stage of its own)."""
+        robust_gates) keeps the stage-wise path (the facade consensus wraps the assigner: no stage of its own).
+        The DTM cell-border buffer (dtm_cell_buffer_m) is in the fused path: a numpy step on the located cells
+        between fused_model_dtm and fused_tail (PlaneAssigner._dtm_border_drop, as in the other paths)."""
         cfg = a.cfg
         if not (a._kernels and a._has_facades and a._grid is not None):
             return False
@@ -1006,7 +1008,7 @@ class FusedAssigner:
             _, cn, cd = a._cell_cache
             n_cells = int(cn.shape[0])
         self._slot = np.full(F + n_cells + 1, -1, dtype=np.int64)   # scratch of group_robust_slots ...
-        self._lock = threading.Lock()                                  # ... hence one assign() at a time
+        self._tls = threading.local()                                  # ... one per thread (_thread_tail_args)
         surface = cfg.max_surface_angle_deg < 90.0
         self._tail_args = (float(cfg.dtm_gate_m), float(cfg.gate_k_sigma), float(cfg.max_gate_m), F,
                            float(cfg.mad_k), float(am.MAD_SCALE_FLOOR_M), float(am._MAD_TO_SIGMA), self._slot,
@@ -1022,9 +1024,18 @@ class FusedAssigner:
 
     def assign(self, P: np.ndarray, N: int, n_nonfinite: int, pose, C: np.ndarray | None, E: np.ndarray):
         """(Assignment, AssignmentStats) for finite body points P (M,3) of N input points (n_nonfinite
-        dropped), the predicted pose, C the symmetrised pose covariance or None, E = _rate_matrix(theta)."""
-        with self._lock:
-            return self._assign(P, N, n_nonfinite, pose, C, E)
+        dropped), the predicted pose, C the symmetrised pose covariance or None, E = _rate_matrix(theta).
+        Thread-safe: the kernels release the GIL, so threads may assign epochs in parallel (the batch smoother's
+        re-assignment); the one array a call writes, the group_robust_slots scratch, is per thread."""
+        return self._assign(P, N, n_nonfinite, pose, C, E)
+
+    def _thread_tail_args(self) -> tuple:
+        """_tail_args with this thread's own scratch `slot` (group_robust_slots leaves it all -1 again)."""
+        t = getattr(self._tls, "tail_args", None)
+        if t is None:
+            a, i = self._tail_args, 7                   # _tail_args[7] is self._slot
+            t = self._tls.tail_args = (*a[:i], np.full_like(self._slot, -1), *a[i + 1:])
+        return t
 
     def _assign(self, P: np.ndarray, N: int, n_nonfinite: int, pose, C: np.ndarray | None, E: np.ndarray):
         a = self.a
@@ -1039,9 +1050,11 @@ class FusedAssigner:
             Pw, Q, fi, self._normals, self._d, Cc, E, has_cov, *self._model_args, *self._amb_args, *self._dtm_args)
         if uns.size:
             cid[uns] = np.asarray(a.dtm.cell_id(np.take(Pw[:, :2], rest[uns], axis=0)), dtype=np.int64)
+        if a._dtm_border is not None:                 # DTM cell-border buffer (numpy, ~R points)
+            a._dtm_border_drop(np.take(Pw[:, :2], rest, axis=0), cid)
         pts, nrm, off, sig, pidx, planes, n_dtm, n_mad, n_surface, n_small, n_model, n_mpl = fused_tail(
             P, Pw, Q, label, s_all, srot_all, rest, cid, a.dtm is not None, self._cn, self._cd, Cc, E, has_cov,
-            *self._tail_args)
+            *self._thread_tail_args())
         K = pts.shape[0]
         G = planes.shape[0]
         counts = {"n_input": N, "n_nonfinite": n_nonfinite, "n_model_gate": n_gate, "n_model_polygon": n_poly,

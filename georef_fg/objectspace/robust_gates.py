@@ -35,6 +35,14 @@ Frames and units as in `objectspace.assignment`: world = local ENU (m), pose cov
    correction explains (|m_f| <= tau_f) is taken back. The DTM rows always take part. Leaving f out matters
    when f alone constrains a direction (a transverse wall for the along-track position): the correction
    would follow its offset, the prediction does not.
+   One-sided against the prediction alone: an occluder is always IN FRONT of its wall, so a facade whose
+   leave-one-out mean residual puts its points BEHIND the predicted wall (m_f * side_f < 0, side_f = +1 when
+   the sensor is on the normal's side, the majority of its points) is tested with the prediction's
+   translation covariance widened by generalisation_allowance_m^2 per axis: the prediction was itself made
+   from model facades good to the allowance, and may be wrong by that much after it followed an undetected
+   occluder, so only OTHER facades can outvote such a facade (a moved model facade: yes; the true wall against a
+   drifted prediction: no, it is kept and pulls the estimate back). Without it, a filter that had followed a
+   panel in front of the only transverse wall rejected the true walls behind it for seconds (decisions.md #21).
    Stateless: every epoch is decided on its own, the same for every estimator (filters give their
    prediction, the smoother its smoothed pose and marginal at re-assignment).
 """
@@ -165,6 +173,11 @@ def facade_consensus(asg: Assignment, pose: Pose, pose_cov: FloatArray | None, a
         Cinv = np.linalg.pinv(C)
     if not np.all(np.isfinite(Cinv)):
         return keep, ConsensusStats()
+    # the prediction alone may outvote a facade only where it sees the facade's points IN FRONT of the wall
+    # (occluder-like); points BEHIND the predicted wall cannot be clutter: there the prediction counts as
+    # uncertain by the generalisation allowance, so that other facades must outvote the facade (no lock-in of
+    # a wrong prediction against the true wall)
+    Cinv_w = np.linalg.inv(C + np.diag([allowance_m ** 2] * 3 + [0.0] * 3))
     pi = np.asarray(asg.plane_index, dtype=np.int64)
     a, q = _jacobian(asg.points_b, pose, asg.normals)
     s = np.einsum("ij,ij->i", q + pose.t, asg.normals) - asg.offsets
@@ -186,11 +199,14 @@ def facade_consensus(asg: Assignment, pose: Pose, pose_cov: FloatArray | None, a
     gf = np.stack([np.bincount(pi, w0 * a[:, x] * s, minlength=P) for x in range(6)], axis=1)
     sbar = np.bincount(pi, s, minlength=P) / Nm
     base = ~model                                          # DTM cells, constraint planes: always in
+    # side of the sensor per plane (+1: on the normal's side), the majority of its points
+    side_f = -np.sign(np.bincount(pi, np.sign(np.einsum("ij,ij->i", q, asg.normals)), minlength=P))
+    side_f[side_f == 0] = 1.0
 
-    def solve(active: np.ndarray, test: np.ndarray):
+    def solve(active: np.ndarray, test: np.ndarray, prior: FloatArray = Cinv):
         """dx with the planes `active`; for the planes `test`: the leave-one-out mean residual and tau."""
         wgt = (active | base).astype(float)
-        H = Cinv + np.einsum("p,pij->ij", wgt, Hf)
+        H = prior + np.einsum("p,pij->ij", wgt, Hf)
         g = wgt @ gf
         Hl = H[None] - wgt[test, None, None] * Hf[test]
         gl = g[None] - wgt[test, None] * gf[test]
@@ -208,9 +224,13 @@ def facade_consensus(asg: Assignment, pose: Pose, pose_cov: FloatArray | None, a
         for _ in range(int(model.sum())):
             ti = np.flatnonzero(active)
             dx, m_t, tau_t = solve(active, ti)
-            m[ti], tau[ti] = m_t, tau_t
             if not ti.size:
                 break
+            behind = m_t * side_f[ti] < 0
+            if behind.any():
+                _, m_w, tau_w = solve(active, ti, Cinv_w)
+                m_t, tau_t = np.where(behind, m_w, m_t), np.where(behind, tau_w, tau_t)
+            m[ti], tau[ti] = m_t, tau_t
             worst = int(np.argmax(np.abs(m_t) / tau_t))
             if abs(m_t[worst]) <= tau_t[worst]:
                 break

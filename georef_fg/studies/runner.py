@@ -18,7 +18,7 @@ import os
 import shutil
 import time
 import uuid
-from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Executor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -34,6 +34,12 @@ from georef_fg.studies.config import (Study, base_key, load_study, realisation_k
 log = logging.getLogger(__name__)
 
 TASK_FILE = "task.json"
+#: Journal of a task's starts (task folder): where each earlier start was interrupted, what is left out.
+ATTEMPTS_FILE = "attempts.json"
+#: An estimator during which a task's worker died (or the study was stopped) this many times is left out of
+#: the task's next start (a row with an error instead), so that a crashing estimator (e.g. a segmentation
+#: fault in a compiled library) cannot stop the study or lose the task's other estimators.
+CRASH_LIMIT = 2
 
 
 @dataclass(frozen=True)
@@ -293,6 +299,7 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     timings: dict[str, Any] = {}
+    attempt = start_attempt(task)
     ds_path, base = ensure_dataset(task, timings)
     t1 = time.perf_counter()
     dataset = (_cached_dataset(str(ds_path), task["epochs"]) if base is None
@@ -304,11 +311,22 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
         cfg = cfg.model_copy(update={"checkpoint_every_epochs": 0})
     try:
         prepared = None if base is None else prepared_epochs(dataset, base, cfg, task["epochs"])
-        res = run(dataset, cfg, task["estimators"], task_dir, epochs=task["epochs"], progress=False,
-                  dataset_path=ds_path, seed=task["seed"], prepared=prepared, degeneracy=False)
-        summary, error = res.summary, None
+        names = [e for e in task["estimators"] if e not in attempt["skipped"]]
+        if names:
+            # resume: a start after an interrupted one keeps the estimators that one finished (pipeline
+            # completion records in .checkpoints/), the first start begins afresh
+            res = run(dataset, cfg, names, task_dir, epochs=task["epochs"], progress=False,
+                      dataset_path=ds_path, seed=task["seed"], prepared=prepared, degeneracy=False,
+                      resume=attempt["attempt"] > 1)
+            summary, error = res.summary, None
+        else:
+            summary, error = {"estimators": {}}, None
     except GeorefError as e:
         summary, error = {"estimators": {}}, str(e)
+    for name in attempt["skipped"]:
+        n = attempt["interrupted_in"][name]
+        summary["estimators"][name] = {"error": f"left out: the task's worker process died (or the study was "
+                                                f"stopped) {n} times while running {name}"}
     timings["run_s"] = time.perf_counter() - t2
     timings["preprocess_s"] = summary.get("preprocess_s")
     timings["estimators"] = {k: e.get("runtime_s") for k, e in summary["estimators"].items() if k != "pose"}
@@ -317,9 +335,47 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     shutil.rmtree(task_dir / ".checkpoints", ignore_errors=True)
     timings["wall_s"] = time.perf_counter() - t0
     out = {"task": _small(task), "rows": _rows_from_summary(task, summary), "error": error,
-           "wall_s": timings["wall_s"], "timings": timings, "pid": os.getpid(), "run_id": uuid.uuid4().hex}
+           "wall_s": timings["wall_s"], "timings": timings, "pid": os.getpid(), "run_id": uuid.uuid4().hex,
+           "attempt": attempt["attempt"], "interrupted_in": attempt["interrupted_in"]}
     atomic_write_text(done, json.dumps(out, indent=1, allow_nan=False, default=str))
     return out
+
+
+def start_attempt(task: dict[str, Any]) -> dict[str, Any]:
+    """Record a start of the task in its ATTEMPTS_FILE and return it: {attempt (1, 2, ...), interrupted_in
+    {estimator: times}, skipped [estimators left out]}.
+
+    A start that finds an earlier start (no task.json: that one's process died or the study was stopped)
+    charges the interruption to the first of the task's estimators, in order, that has no completion record
+    (the pipeline writes one per finished estimator) and is not left out already: the estimator it was
+    running. An estimator charged CRASH_LIMIT times is left out from then on."""
+    from georef_fg.io.results import atomic_write_text
+    from georef_fg.pipeline import CHECKPOINT_DIR
+
+    task_dir = Path(task["task_dir"])
+    task_dir.mkdir(parents=True, exist_ok=True)
+    path = task_dir / ATTEMPTS_FILE
+    try:
+        journal = json.loads(path.read_text()) if path.is_file() else []
+    except (OSError, json.JSONDecodeError):
+        journal = []
+    last = journal[-1] if journal else {"interrupted_in": {}, "skipped": []}
+    counts = dict(last.get("interrupted_in") or {})
+    skipped = list(last.get("skipped") or [])
+    at = None
+    if journal:
+        ck = task_dir / CHECKPOINT_DIR
+        at = next((e for e in task["estimators"] if e not in skipped and not (ck / f"{e}.json").is_file()), None)
+        if at is not None:
+            counts[at] = counts.get(at, 0) + 1
+            if counts[at] >= CRASH_LIMIT:
+                skipped.append(at)
+                log.warning("task %s/r%03d: %s left out (interrupted %d times in it)", task["variant"],
+                            task["realisation"], at, counts[at])
+    entry = {"attempt": len(journal) + 1, "pid": os.getpid(), "previous_interrupted_in": at,
+             "interrupted_in": counts, "skipped": skipped}
+    atomic_write_text(path, json.dumps(journal + [entry], indent=1))
+    return entry
 
 
 # -------------------------------------------------------------------------------------------- executors
@@ -327,7 +383,8 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
 def make_executor(scheduler: str | None = None, dask_local: int | None = None,
                   workers: int | None = None) -> Iterator[Executor]:
     """A concurrent.futures.Executor: Dask client on `scheduler`, a Dask LocalCluster of `dask_local`
-    workers (one thread each), or a local process pool of `workers` (default: CPU count)."""
+    workers (one thread each), or a local process pool of `workers` (default: CPU count; a CrashSafePool: a
+    worker that dies fails only its own task, which run_study then submits again)."""
     if scheduler is not None or dask_local is not None:
         try:
             from distributed import Client, LocalCluster
@@ -347,10 +404,9 @@ def make_executor(scheduler: str | None = None, dask_local: int | None = None,
             if cluster is not None:
                 cluster.close()
     else:
-        import multiprocessing as mp
+        from georef_fg.studies.pool import CrashSafePool
 
-        with ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1,
-                                 mp_context=mp.get_context("spawn")) as ex:
+        with CrashSafePool(max_workers=workers or os.cpu_count() or 1) as ex:
             yield ex
 
 
@@ -409,22 +465,39 @@ def run_study(study_path: str | Path, out_dir: str | Path, executor: Executor | 
     groups: dict[str, list[dict[str, Any]]] = {}
     for t in tasks:
         groups.setdefault(t["run_key"], []).append(t)
-    todo = [m[0] for m in groups.values() if not any(_finished(t) for t in m)]
+    # realisation by realisation (all variants of r before r + 1): a study stopped early holds whole
+    # realisations, which `--resume --realisations N` can summarise (realisation r's seed does not depend on N)
+    todo = sorted((m[0] for m in groups.values() if not any(_finished(t) for t in m)),
+                  key=lambda t: (t["realisation"], t["variant_index"]))
     log.info("%d tasks (%d distinct runs), %d to run", len(tasks), len(groups), len(todo))
     executed = 0
     if todo:
         with (_nullcontext(executor) if executor is not None else make_executor()) as ex:
             futures = {ex.submit(run_task, t): t for t in todo}
+            starts = {t["task_dir"]: 1 for t in todo}
             bar = _bar(progress, len(todo), study.settings.name)
             try:
-                for f in as_completed(futures):
-                    t = futures[f]
-                    try:
-                        f.result()
-                        executed += 1
-                    except Exception as e:  # noqa: BLE001 - one task must not lose the study
-                        log.error("task %s/r%03d failed: %s", t["variant"], t["realisation"], e)
-                    bar.update(1)
+                while futures:
+                    done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        t = futures.pop(f)
+                        try:
+                            f.result()
+                            executed += 1
+                        except Exception as e:  # noqa: BLE001 - one task must not lose the study
+                            limit = CRASH_LIMIT * len(t["estimators"]) + 1
+                            if _worker_died(e) and starts[t["task_dir"]] < limit:
+                                # run_task resumes it and leaves out an estimator that keeps killing it
+                                starts[t["task_dir"]] += 1
+                                log.warning("task %s/r%03d: %s; submitted again", t["variant"], t["realisation"],
+                                            e)
+                                try:
+                                    futures[ex.submit(run_task, t)] = t
+                                    continue
+                                except Exception as e2:  # noqa: BLE001 - e.g. a broken foreign executor
+                                    e = e2
+                            log.error("task %s/r%03d failed: %s", t["variant"], t["realisation"], e)
+                        bar.update(1)
             finally:
                 bar.close()
     for members in groups.values():
@@ -437,6 +510,15 @@ def run_study(study_path: str | Path, out_dir: str | Path, executor: Executor | 
     timings = collect_timings(tasks)
     aggregates = write_outputs(out, study, tasks, rows, failed, timings)
     return StudyResult(out, rows, aggregates, executed, failed, timings)
+
+
+def _worker_died(e: BaseException) -> bool:
+    """The task's worker process died (CrashSafePool, a broken ProcessPoolExecutor, Dask's KilledWorker)."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    from georef_fg.studies.pool import WorkerCrashed
+
+    return isinstance(e, (WorkerCrashed, BrokenProcessPool)) or type(e).__name__ == "KilledWorker"
 
 
 def _finished(task: dict[str, Any]) -> bool:

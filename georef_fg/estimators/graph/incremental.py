@@ -17,13 +17,16 @@ point from then on):
   previous state held at its linearisation point as in the IEKF. Each update linearises only new or
   relinearised factors and eliminates a 24 (+3 per plane) dof system. gtsam.ISAM2 on such a window takes its
   batch path every update (more than 65 % of the variables affected), relinearising every factor each time.
+  The iSAM2 filter runs the same window as numba kernels where every factor allows it (graph.fast_window: no
+  robust kernel, no constraint facades); this loop is its reference.
 - ``"isam2"``: one gtsam.ISAM2 over the whole history, past poses held at their filtered linearisation point
   (noRelinKeys); the iSAM2 holds the full smoothed solution at the end. The reference for "window" (same
   linearisation, same filtered states); its update cost grows with the chain (ECOSYSTEM.md).
 - ``"lag"`` (the fixed-lag smoother's default, :class:`LagSmoother`): gtsam.ISAM2 with the variables older than
-  the lag marginalised (ISAM2.marginalizeLeaves) and iSAM2's own elimination ordering (the keys of new factors
-  last: chronological on the chain, the oldest state a leaf), so an update re-eliminates only the newest
-  cliques; constant cost and memory per epoch.
+  the lag marginalised (ISAM2.marginalizeLeaves) and each update's elimination ordering constrained
+  chronologically (constrainedKeys over the keys it re-eliminates: epoch by epoch, the planes last), so the
+  Bayes tree is a chain with the oldest state a leaf and an update re-eliminates only the newest cliques;
+  constant cost and memory per epoch.
 - ``"ifls"``: gtsam.IncrementalFixedLagSmoother (same graph and marginalisation as "lag"; its two-group ordering
   constraint - marginalisable / rest - lets CCOLAMD interleave the window, and the marginalised variables'
   children are re-eliminated every update: cost ~ window length). Kept as the reference for "lag".
@@ -296,28 +299,67 @@ class FullISAM2(_ISAM2Backend):
 class LagSmoother(_ISAM2Backend):
     """Fixed-lag smoothing on a plain gtsam.ISAM2 (module docstring, "lag"): timestamps as in
     gtsam.IncrementalFixedLagSmoother (keys older than newest - lag are marginalised after the update that
-    makes them old); iSAM2's own ordering (the keys of the new factors eliminated last: chronological on the
-    chain, the oldest state a leaf)."""
+    makes them old, ISAM2.marginalizeLeaves).
+
+    Ordering: every update passes ISAM2UpdateParams.constrainedKeys for exactly the keys it will re-eliminate
+    (ISAM2.predictUpdateInfo), grouped chronologically: one group per epoch (X, V), oldest first, the
+    constraint planes last. The Bayes tree is then a chain, oldest epoch at the bottom, planes in the root: the
+    keys that leave the window are always leaves, and an update re-eliminates only the newest cliques (or, when
+    a variable is relinearised, the path from its clique to the root). iSAM2's default ordering (only the keys
+    of the new factors constrained last) lets CCOLAMD interleave the re-eliminated keys; a constraint plane
+    that is no longer observed then sinks below window states, and marginalizeLeaves on a key that is no longer
+    a leaf crashed gtsam (segmentation fault, urban_canyon_artificial_constraint epoch 2020: the facade leaves
+    view at ~19 s). Group numbers are dense over the re-eliminated keys (CCOLAMD rejects a group number above
+    the number of variables it orders). When the update takes iSAM2's batch path (predictUpdateInfo's flag)
+    every variable is re-ordered, so every variable is constrained: predictUpdateInfo's affected set does not
+    hold the whole system then, and the keys left out fell into group 0 with the oldest window state, CCOLAMD
+    put a newer state below an older one, and marginalizeLeaves of non-leaves dropped a window state from the
+    tree ("Requested the BayesTree clique for a key that is not in the BayesTree", constraint-facade study)."""
 
     def __init__(self, params: gtsam.ISAM2Params, lag_s: float) -> None:
         params.findUnusedFactorSlots = True               # reuse the slots of marginalised factors
         self.isam = gtsam.ISAM2(params)
         self.lag_s = float(lag_s)
         self.stamps: dict[int, float] = {}
+        self._epoch_of: dict[int, int] = {}               # X / V key -> epoch number (planes: none = last)
+        self._n_epochs = 0
+
+    def _update_params(self, g: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.ISAM2UpdateParams:
+        """The update's ordering constraint: chronological groups over the keys it re-eliminates."""
+        up = gtsam.ISAM2UpdateParams()
+        affected, batch = self.isam.predictUpdateInfo(g, values, up)
+        keys = {int(k) for k in affected} | {int(k) for k in values.keys()}
+        if batch:              # the batch path re-orders EVERY variable; keys left out of constrainedKeys get
+            keys |= {int(k) for k in self.isam.getLinearizationPoint().keys()}   # group 0 and interleave
+        last = self._n_epochs                              # planes after every epoch
+        rank = {k: self._epoch_of.get(k, last) for k in keys}
+        level = {r: i for i, r in enumerate(sorted(set(rank.values())))}
+        groups = gtsam.KeyGroupMap()
+        for k, r in rank.items():
+            groups.insert2(k, level[r])
+        up.constrainedKeys = groups
+        return up
 
     def update(self, g=None, values=None, stamps=None) -> None:
         g = gtsam.NonlinearFactorGraph() if g is None else g
         values = gtsam.Values() if values is None else values
+        if values.size():
+            new_states = [int(k) for k in values.keys() if gtsam.Symbol(k).chr() in (_X_CHR, _V_CHR)]
+            if new_states:
+                for k in new_states:
+                    self._epoch_of[k] = self._n_epochs
+                self._n_epochs += 1
         if stamps:
             self.stamps.update({int(k): float(t) for k, t in stamps.items()})
         now = max(self.stamps.values()) if self.stamps else 0.0
         old = [k for k, t in self.stamps.items() if t < now - self.lag_s]
-        self.isam.update(g, values)
+        self.isam.update(g, values, self._update_params(g, values))
         if old:
             leaves = gtsam.KeyList()
             for k in old:
                 leaves.push_back(k)
                 del self.stamps[k]
+                self._epoch_of.pop(k, None)
             self.isam.marginalizeLeaves(leaves)
 
 
@@ -382,6 +424,11 @@ class IncrementalRun:
     values: gtsam.Values | None = None                       # filtered X, V and the planes' first values
     downweighted: np.ndarray | None = None                   # (K,) robust factors down-weighted at the output
                                                              # estimate per epoch (graph.robust_weights)
+
+    def kept_factors(self) -> bool:
+        """Whether the run kept its factors and filtered values (graph, values; a subclass may make them only
+        when they are first asked for, so ask this instead of `graph is not None`)."""
+        return self.graph is not None and self.values is not None
 
 
 def _iterate(be: _Backend, k: int, lin: gtsam.Pose3, gcfg) -> tuple[gtsam.Pose3, int]:
