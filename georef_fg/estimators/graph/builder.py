@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import re
+import sys
 from dataclasses import dataclass
 
 import gtsam
@@ -58,7 +59,7 @@ def fit_plane(points_w: FloatArray, model_normal: FloatArray) -> Plane:
     return Plane(n, float(n @ c))
 
 
-@dataclass
+@dataclass(slots=True)
 class EpochRecord:
     """What the estimators keep per epoch (besides the graph): for outputs and re-assignment."""
 
@@ -314,8 +315,28 @@ def state_change(a: gtsam.Pose3, b: gtsam.Pose3) -> float:
     return float(max(np.max(np.abs(tb - ta)), np.max(np.abs(dth))))
 
 
+#: recently seen per-epoch plane-id sets (bounded): consecutive epochs mostly see the same planes, so their records
+#: share one frozenset of interned ids instead of each holding its own (~3.9 -> ~0.3 KB per epoch on the canyon:
+#: the fixed-lag smoother's memory on long runs; frozensets are immutable, so sharing is safe)
+_PLANE_SETS: dict[frozenset, frozenset] = {}
+_PLANE_SETS_MAX = 256
+
+
+def canonical_plane_ids(ids) -> frozenset[str]:
+    """frozenset(ids), the same object as an equal set seen recently (ids interned)."""
+    fs = frozenset(map(sys.intern, ids))
+    c = _PLANE_SETS.get(fs)
+    if c is not None:
+        return c
+    if len(_PLANE_SETS) >= _PLANE_SETS_MAX:
+        _PLANE_SETS.pop(next(iter(_PLANE_SETS)), None)
+    _PLANE_SETS[fs] = fs
+    return fs
+
+
 def record_of(epoch: Epoch, asg: Assignment) -> EpochRecord:
-    return EpochRecord(float(epoch.time_s), asg.n_points, asg.n_planes, frozenset(asg.plane_ids), int(asg.n_rejected))
+    return EpochRecord(float(epoch.time_s), asg.n_points, asg.n_planes, canonical_plane_ids(asg.plane_ids),
+                       int(asg.n_rejected))
 
 
 def pose_of(p: gtsam.Pose3) -> Pose:
