@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_fuzz_cli import assert_one_line_error as _one_line_error
 
 ENV = {**os.environ, "PROJ_NETWORK": "OFF", "MPLBACKEND": "Agg"}
 REPO = Path(__file__).resolve().parents[1]
@@ -31,14 +32,7 @@ def run_lkf(ds: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
 
 def assert_one_line_error(proc: subprocess.CompletedProcess, names: str, problem: str) -> str:
     """Exit 1, no traceback, exactly one `error:` line (the last on stderr) naming `names` and matching `problem`."""
-    assert proc.returncode == 1, f"exit {proc.returncode}\nstdout:{proc.stdout}\nstderr:{proc.stderr}"
-    assert "Traceback" not in proc.stderr, proc.stderr
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    errors = [ln for ln in lines if ln.startswith("error: ")]
-    assert len(errors) == 1 and lines[-1] == errors[0], proc.stderr
-    assert names in errors[0], errors[0]
-    assert re.search(problem, errors[0]), errors[0]
-    return errors[0]
+    return _one_line_error(proc, names, problem, empty_stdout=False)
 
 
 @pytest.fixture(scope="module")

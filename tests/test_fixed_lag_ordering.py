@@ -62,12 +62,8 @@ def constraint_cfg(**graph):
     return make_config(**graph).model_copy(update={"constraints": ConstraintConfig(facades=("wall_n",))})
 
 
-@pytest.mark.parametrize("seen_until", [80, 15])
-def test_bayes_tree_stays_chronological(monkeypatch, seen_until):
-    """After every update: planes only in the root, no clique whose frontal state is newer than its separator's.
-    With the facade out of view for 6.5 lags (seen_until=15) the unobserved plane is only linked to the oldest
-    state (the marginal factor); iSAM2's default ordering then eliminated it below the window and
-    marginalizeLeaves crashed gtsam on the real canyon (issue 5). Both cases broke the invariant before."""
+def record_tree_violations(monkeypatch) -> list[str]:
+    """A list that collects tree_violations after every LagSmoother.update from now on (monkeypatched)."""
     found: list[str] = []
     orig = inc.LagSmoother.update
 
@@ -76,6 +72,16 @@ def test_bayes_tree_stays_chronological(monkeypatch, seen_until):
         found.extend(tree_violations(self.isam))
 
     monkeypatch.setattr(inc.LagSmoother, "update", checked)
+    return found
+
+
+@pytest.mark.parametrize("seen_until", [80, 15])
+def test_bayes_tree_stays_chronological(monkeypatch, seen_until):
+    """After every update: planes only in the root, no clique whose frontal state is newer than its separator's.
+    With the facade out of view for 6.5 lags (seen_until=15) the unobserved plane is only linked to the oldest
+    state (the marginal factor); iSAM2's default ordering then eliminated it below the window and
+    marginalizeLeaves crashed gtsam on the real canyon (issue 5). Both cases broke the invariant before."""
+    found = record_tree_violations(monkeypatch)
     scene = gap_scene(80, seen_until)
     res = FixedLagSmoother().run(scene.epochs, make_ctx(scene, constraint_cfg()))
     assert res.complete and res.epochs == 80
@@ -174,14 +180,7 @@ def test_constraint_study_realisation_runs_through(monkeypatch, tmp_path):
     from georef_fg.studies.config import load_study
     from georef_fg.studies.runner import make_tasks, run_task
 
-    found: list[str] = []
-    orig = inc.LagSmoother.update
-
-    def checked(self, *a, **kw):
-        orig(self, *a, **kw)
-        found.extend(tree_violations(self.isam))
-
-    monkeypatch.setattr(inc.LagSmoother, "update", checked)
+    found = record_tree_violations(monkeypatch)
     root = Path(__file__).resolve().parents[1]
     (tmp_path / "tasks").mkdir()
     tasks = make_tasks(load_study(root / "scenarios/studies/filter_vs_smoother.toml"), tmp_path, realisations=3,

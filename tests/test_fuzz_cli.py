@@ -20,15 +20,20 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
                           env=ENV, timeout=120)
 
 
-def assert_one_line_error(proc: subprocess.CompletedProcess, names: str) -> str:
-    """Exit 1, no traceback, exactly one `error:` line, the last line on stderr, naming the file `names`."""
+def assert_one_line_error(proc: subprocess.CompletedProcess, names: str, problem: str | None = None,
+                          empty_stdout: bool = True) -> str:
+    """Exit 1, no traceback, exactly one `error:` line, the last line on stderr, naming the file `names` (and
+    matching the regex `problem`); with empty_stdout, nothing on stdout."""
     assert proc.returncode == 1, f"exit {proc.returncode}\nstdout:{proc.stdout}\nstderr:{proc.stderr}"
     assert "Traceback" not in proc.stderr, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     errors = [ln for ln in lines if ln.startswith("error: ")]
     assert len(errors) == 1 and lines[-1] == errors[0], proc.stderr
     assert names in errors[0], errors[0]
-    assert proc.stdout.strip() == ""
+    if problem is not None:
+        assert re.search(problem, errors[0]), errors[0]
+    if empty_stdout:
+        assert proc.stdout.strip() == ""
     return errors[0]
 
 

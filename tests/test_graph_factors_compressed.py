@@ -42,6 +42,17 @@ def _values(*items):
     return v
 
 
+def _assert_same_problem(full, group, v) -> None:
+    """The compressed factor poses the same least-squares problem at v: error, Gauss-Newton Hessian and gradient;
+    its Jacobians against central differences."""
+    assert group.error(v) == pytest.approx(full.error(v), rel=1e-10)
+    Hf, gf, _ = _hessian(full, v)
+    Hg, gg, _ = _hessian(group, v)
+    np.testing.assert_allclose(Hg, Hf, rtol=0, atol=1e-10 * np.max(np.abs(Hf)))
+    np.testing.assert_allclose(gg, gf, rtol=0, atol=1e-10 * max(1.0, np.max(np.abs(gf))))
+    _check_jacobians(group, v)
+
+
 @pytest.mark.parametrize("n, normals", [(40, None), (600, None), (7, None),            # N < 13: rank <= N
                                         (30, [0.0, 1.0, 0.0]),                          # one wall: rank 4
                                         (50, [[0.0, 1.0, 0.0]] * 25 + [[0.0, 0.0, 1.0]] * 25)])   # wall + ground
@@ -52,12 +63,7 @@ def test_point_plane_group_equals_point_rows(rng, n, normals):
     assert group.dim() <= 13
     for _ in range(3):
         v = _values((X(0), _pose(rng)))
-        assert group.error(v) == pytest.approx(full.error(v), rel=1e-10)
-        Hf, gf, _ = _hessian(full, v)
-        Hg, gg, _ = _hessian(group, v)
-        np.testing.assert_allclose(Hg, Hf, rtol=0, atol=1e-10 * np.max(np.abs(Hf)))
-        np.testing.assert_allclose(gg, gf, rtol=0, atol=1e-10 * max(1.0, np.max(np.abs(gf))))
-        _check_jacobians(group, v)
+        _assert_same_problem(full, group, v)
 
 
 def test_point_plane_group_numpy_path_equals_kernel(rng, monkeypatch):
@@ -97,12 +103,7 @@ def test_coplanarity_group_equals_point_rows(rng, n):
     assert group.dim() <= 4
     for _ in range(3):
         v = _values((X(2), _pose(rng)), (P(0), fac.plane_value(Plane(rng.normal(size=3), rng.normal(0, 10)))))
-        assert group.error(v) == pytest.approx(full.error(v), rel=1e-10)
-        Hf, gf, _ = _hessian(full, v)
-        Hg, gg, _ = _hessian(group, v)
-        np.testing.assert_allclose(Hg, Hf, rtol=0, atol=1e-10 * np.max(np.abs(Hf)))
-        np.testing.assert_allclose(gg, gf, rtol=0, atol=1e-10 * max(1.0, np.max(np.abs(gf))))
-        _check_jacobians(group, v)
+        _assert_same_problem(full, group, v)
 
 
 def test_coplanarity_group_robust(rng):
