@@ -98,7 +98,8 @@ def test_tilted_facade_rotates_about_bottom_edge(pair):
 
 def test_missing_building_only_in_model(pair):
     clean, bad, fc = pair
-    gone = {f.id for f in clean.model.facades if f.building_id in ("UC_E02", "UC_E02_bay1")}
+    # the building and its BuildingParts (bays are named <parent>_bay<k>)
+    gone = {f.id for f in clean.model.facades if f.building_id == "UC_E02" or f.building_id.startswith("UC_E02_")}
     assert gone and not gone & {f.id for f in bad.model.facades}
     assert len(bad.model.facades) == len(clean.model.facades) - len(gone)
     # the true world (what the scanners see) still has the building

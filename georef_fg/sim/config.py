@@ -33,69 +33,156 @@ class FrameConfig(_Frozen):
 
 
 class WorldEffects(_Frozen):
-    """How the true world differs from the LoD-2 model (all sizes in metres/degrees)."""
+    """How the true world differs from the LoD-2 model (all sizes in metres/degrees).
+
+    Sizes given as (lo, hi) are drawn uniformly per object. Object counts (trees, cars, ...) are per world;
+    the defaults here are the urban canyon's, the other worlds override them (InnerCourtyardWorld,
+    CityGMLWorld). `WorldEffects.none()` switches every effect off (true world = model + flat terrain).
+    """
 
     facade_offset_sigma_m: float = Field(0.03, ge=0)      # per-wall shift along its normal, N(0, sigma)
     facade_tilt_sigma_deg: float = Field(0.2, ge=0)       # per-wall tilt about its bottom edge, N(0, sigma)
     floor_height_m: float = Field(3.0, gt=0)
-    window_width_m: float = Field(1.2, gt=0)
-    window_height_m: float = Field(1.5, gt=0)
+    window_width_m: float = Field(1.3, gt=0)
+    window_height_m: float = Field(1.7, gt=0)
     window_sill_m: float = Field(0.9, ge=0)               # above the floor level
     window_spacing_m: float = Field(2.6, gt=0)            # centre to centre along the wall
     window_recess_m: float = Field(0.15, ge=0)            # depth of window/door reveals (0: no openings)
+    # share of the windows whose glass lets the beam into the room (no curtain/blind): returns from the
+    # interior, room_depth_m behind the facade; the others return from the glass/curtain at the reveal depth
+    window_interior_probability: float = Field(0.6, ge=0, le=1)
+    room_depth_m: tuple[float, float] = (2.5, 5.0)
     door_width_m: float = Field(1.1, gt=0)
     door_height_m: float = Field(2.2, gt=0)
     door_probability: float = Field(0.3, ge=0, le=1)      # ground-floor window slot becomes a door
-    balcony_probability: float = Field(0.15, ge=0, le=1)  # per upper-floor window slot
+    # a door is a recessed entrance (porch, not in LoD-2: the footprint is the outer wall line)
+    entrance_recess_probability: float = Field(0.5, ge=0, le=1)
+    entrance_recess_depth_m: tuple[float, float] = (1.0, 2.0)
+    entrance_recess_width_m: float = Field(2.2, gt=0)
+    balcony_probability: float = Field(0.3, ge=0, le=1)   # per upper-floor window slot
     balcony_depth_m: float = Field(1.2, gt=0)
     balcony_width_m: float = Field(2.2, gt=0)
     balcony_height_m: float = Field(1.1, gt=0)            # solid parapet box (slab + railing)
+    # loggias (recessed balconies, not in LoD-2): per wall with openings (>= 2 floors, >= 5 m) a column of
+    # them over the upper floors, 1 m parapet
+    loggia_probability: float = Field(0.1, ge=0, le=1)
+    loggia_width_m: float = Field(3.0, gt=0)
+    loggia_depth_m: tuple[float, float] = (1.2, 1.8)
+    # oriel (bay window on the upper floors, Erker): not in LoD-2 (the footprint is the ground floor's);
+    # per wall with openings that is at least 7 m long and 3 floors high
+    oriel_probability: float = Field(0.3, ge=0, le=1)
+    oriel_depth_m: tuple[float, float] = (0.5, 0.9)
+    oriel_width_m: tuple[float, float] = (2.4, 3.6)
+    # shop front: per wall with openings (>= 2 slots, >= 2 floors) the ground floor is shop windows (2.1 m
+    # wide, 0.5 m to 0.4 m below the first floor) with the shop behind, one door, half of them an awning
+    shop_front_probability: float = Field(0.4, ge=0, le=1)
+    shop_depth_m: tuple[float, float] = (4.0, 8.0)
+    # facade relief of period facades (plinth, floor cornices, main cornice, pilasters between the window
+    # axes), per wall with openings; depths U(relief_depth_m) (main cornice up to twice the upper bound).
+    # Off by default: it widens the per-plane MAD test, so more off-plane points are kept (biased planes)
+    relief_probability: float = Field(0.0, ge=0, le=1)
+    relief_depth_m: tuple[float, float] = (0.1, 0.2)
+    downpipe_probability: float = Field(0.5, ge=0, le=1)  # per wall with openings: a 10 cm rain pipe near one end
     roof_overhang_m: float = Field(0.4, ge=0)             # eaves and gable ends beyond the walls
     terrain_roughness_sigma_m: float = Field(0.01, ge=0)  # white noise on the true terrain nodes
     terrain_true_resolution_m: float = Field(0.25, gt=0)  # node spacing of the true terrain mesh
     curb_height_m: float = Field(0.12, ge=0)              # sidewalk above the road (urban canyon)
     sidewalk_width_m: float = Field(2.5, ge=0)
-    parked_cars: int = Field(6, ge=0)
-    clutter_objects: int = Field(12, ge=0)                # bins, posts, boxes (urban canyon)
-    containers: int = Field(4, ge=0)                      # courtyard
-    material_stacks: int = Field(6, ge=0)                 # courtyard: stored material
+    parked_cars: int = Field(22, ge=0)
+    van_share: float = Field(0.25, ge=0, le=1)            # of the parked cars: vans (5.2 x 2.0 x 2.4 m)
+    clutter_objects: int = Field(20, ge=0)                # posts, signs, bins, cabinets, bollards (urban canyon)
+    bicycles: int = Field(6, ge=0)
+    containers: int = Field(0, ge=0)                      # courtyard
+    material_stacks: int = Field(0, ge=0)                 # courtyard: stored material
+    # trees: a trunk and a crown of randomly oriented leaves (triangles) in an ellipsoid; the leaf area
+    # density (m^2 of leaf per m^3 of crown) sets how much of the crown a beam passes (about
+    # exp(-0.5 LAD path) through the crown)
+    trees: int = Field(12, ge=0)
+    tree_crown_radius_m: tuple[float, float] = (2.5, 3.5)
+    tree_crown_base_m: tuple[float, float] = (4.5, 5.5)   # above the ground (4.5 m: clearance over a roadway)
+    tree_crown_height_m: tuple[float, float] = (5.0, 8.0)
+    leaf_area_density: float = Field(0.7, ge=0)           # summer crowns (LAI ~4 over 5-8 m of crown)
+    leaf_size_m: float = Field(0.3, gt=0)                 # side of the (equilateral) leaf triangles
+    bushes: int = Field(0, ge=0)                          # shrubs (leaf clouds, 0.6-1.8 m high)
+
+    @classmethod
+    def none(cls) -> "WorldEffects":
+        """Every effect off: walls exactly on the model, no openings, overhangs, roughness or objects."""
+        return cls(facade_offset_sigma_m=0.0, facade_tilt_sigma_deg=0.0, window_recess_m=0.0,
+                   window_interior_probability=0.0, entrance_recess_probability=0.0, balcony_probability=0.0,
+                   loggia_probability=0.0,
+                   oriel_probability=0.0, shop_front_probability=0.0, relief_probability=0.0,
+                   downpipe_probability=0.0, roof_overhang_m=0.0,
+                   terrain_roughness_sigma_m=0.0, parked_cars=0, clutter_objects=0, bicycles=0, containers=0,
+                   material_stacks=0, trees=0, bushes=0)
 
 
 class UrbanCanyonWorld(_Frozen):
-    """A straight street with continuous building rows; facades almost all parallel to the street."""
+    """A straight street with continuous rows of row houses; facades almost all parallel to the street.
+
+    Each house is its own LoD-2 building (own walls, as in the NRW tiles: a row of 6-10 m wide houses, not
+    one long block); the east row has house edges (setbacks) and protruding bays: the transverse facades.
+    """
 
     kind: Literal["urban_canyon"] = "urban_canyon"
     street_azimuth_deg: float = 8.0        # street direction, clockwise from north (world ENU frame)
     street_width_m: float = Field(17.0, gt=0)   # facade to facade
     slope_percent: float = 1.0             # terrain rises along the street
     cross_slope_percent: float = 0.5
-    # buildings along the street (lengths along the street, m); row starts at s = -8 m
-    west_building_lengths_m: tuple[float, ...] = (38.0, 19.0, 14.0)
-    east_building_lengths_m: tuple[float, ...] = (10.0, 9.0, 12.0, 8.0, 11.0, 9.0, 12.0)
-    east_setbacks_m: tuple[float, ...] = (0.0, 1.2, 0.0, -0.8, 0.5, 0.0, 1.5)   # house edges (transverse walls)
-    east_jutties: int = Field(3, ge=0)     # protruding bays (risalits) on the east facades
+    # buildings along the street (lengths along the street, m); row starts at s = -8 m. The first west
+    # building (UC_W00, 38 m: an apartment block) carries the constraint facade UC_W00_wall0.
+    west_building_lengths_m: tuple[float, ...] = (38.0, 6.5, 5.5, 7.0, 6.0, 8.0)
+    east_building_lengths_m: tuple[float, ...] = (6.5, 5.5, 6.0, 5.0, 7.0, 5.5, 6.0, 6.5, 5.0, 6.5, 5.5, 6.0)
+    east_setbacks_m: tuple[float, ...] = (0.0, 1.2, 0.0, -0.8, 0.5, 0.0, 1.5, 0.4, 0.0, -0.6, 0.3, 0.0)  # house edges
+    east_jutties: int = Field(4, ge=0)     # protruding bays (risalits) on the east facades
     building_depth_m: tuple[float, float] = (11.0, 14.0)
     eave_height_m: tuple[float, float] = (13.0, 19.0)
     gable_probability: float = Field(0.6, ge=0, le=1)
     roof_pitch_deg: tuple[float, float] = (30.0, 45.0)
     row_start_m: float = -8.0
+    street_tree_sides: Literal["east", "west", "both"] = "both"   # parking lanes with tree pits
     effects: WorldEffects = WorldEffects()
 
 
 class InnerCourtyardWorld(_Frozen):
-    """A closed courtyard: a ring of LoD-2 buildings around a yard with a gently sloping terrain."""
+    """A closed, extensive courtyard: a ring of LoD-2 row houses around a yard with a gently sloping terrain.
+
+    The yard sides of the houses carry annexes (BuildingParts): narrow stair towers up to below the eave
+    and one-storey extensions; a row of garages (separate buildings, in the model) stands on the north side.
+    Not in the model: trees in the middle of the yard, shrubs, cars, bicycle stands, containers, material.
+    """
 
     kind: Literal["inner_courtyard"] = "inner_courtyard"
-    yard_size_m: tuple[float, float] = (32.0, 26.0)   # east-west, north-south inner extent
-    buildings_per_side: tuple[int, int] = (4, 3)       # along east-west sides, along north-south sides
+    yard_size_m: tuple[float, float] = (40.0, 32.0)   # east-west, north-south inner extent
+    buildings_per_side: tuple[int, int] = (7, 5)       # along east-west sides (incl. the corners), north-south
     building_depth_m: tuple[float, float] = (10.0, 14.0)
     eave_height_m: tuple[float, float] = (9.0, 15.0)
     setback_m: float = Field(1.5, ge=0)                # max house-edge step
     gable_probability: float = Field(0.4, ge=0, le=1)
     roof_pitch_deg: tuple[float, float] = (30.0, 45.0)
     slope_percent: tuple[float, float] = (1.5, -0.8)   # terrain slope east, north
-    effects: WorldEffects = WorldEffects(parked_cars=5, curb_height_m=0.0, sidewalk_width_m=0.0,
-                                         clutter_objects=0)
+    annex_probability: float = Field(0.7, ge=0, le=1)  # per ring house: a stair tower or extension on the yard side
+    # of the annexes: steel balcony towers added after the survey, missing in the model
+    annex_unmodelled_probability: float = Field(0.4, ge=0, le=1)
+    # garages in a row on the north side of the yard (off by default: under the drone's loop their roofs hide
+    # the ground the courtyard's height rests on -- the DTM is its only vertical information)
+    garages: int = Field(0, ge=0)
+    # sheds / bicycle shelters in the yard, not in the model (off by default: a flat shed roof seen from the
+    # drone is a second "ground" 2.2-2.6 m up that a poorly predicted height can lock onto)
+    sheds: int = Field(0, ge=0)
+    yard_parking: int = Field(10, ge=0)                # cars parked along the south, west and east walls
+    hedges: int = Field(0, ge=0)                       # hedges in the yard (4-8 m long, 1.2-1.8 m high)
+    # trees in the middle of the yard (east, north m), clear of the drone's loop; effects.trees of them are planted
+    tree_positions_m: tuple[tuple[float, float], ...] = ((-6.5, 1.0), (6.0, -1.5), (0.0, 4.5), (-1.0, -3.5),
+                                                         (11.0, 3.0))
+    effects: WorldEffects = WorldEffects(parked_cars=3, curb_height_m=0.0, sidewalk_width_m=0.0,
+                                         clutter_objects=0, shop_front_probability=0.0, relief_probability=0.0,
+                                         bicycles=8,
+                                         containers=2, material_stacks=5, trees=3, bushes=12,
+                                         window_interior_probability=0.8,
+                                         balcony_probability=0.35, loggia_probability=0.35,
+                                         tree_crown_radius_m=(3.0, 4.0),
+                                         tree_crown_base_m=(2.5, 3.5), tree_crown_height_m=(6.0, 8.0))
 
 
 class CityGMLWorld(_Frozen):
@@ -108,7 +195,8 @@ class CityGMLWorld(_Frozen):
     model_path: str
     aoi_margin_m: float = Field(60.0, gt=0)            # model clipped to the waypoint bbox + margin
     dtm_resolution_m: float = Field(1.0, gt=0)
-    effects: WorldEffects = WorldEffects(parked_cars=8, clutter_objects=10, terrain_true_resolution_m=0.5)
+    effects: WorldEffects = WorldEffects(parked_cars=8, clutter_objects=10, bicycles=0, trees=0,
+                                         terrain_true_resolution_m=0.5)
 
 
 WorldConfig = Annotated[Union[UrbanCanyonWorld, InnerCourtyardWorld, CityGMLWorld], Field(discriminator="kind")]
