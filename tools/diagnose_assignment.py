@@ -25,7 +25,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-LABELS = ("terrain", "wall", "roof", "detail", "clutter")
+LABELS = ("terrain", "wall", "roof", "detail", "clutter", "vegetation", "interior", "unmodelled")
 
 
 def _true_world_labels(scenario: Path, dataset):
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
                 continue
             s = np.concatenate(r["s"])
             lab = np.concatenate(r["lab"]) if r["lab"] else np.zeros(0, int)
-            hits = " ".join(f"{LABELS[i]}:{np.mean(lab == i) * 100:.0f}%" for i in range(5)
+            hits = " ".join(f"{LABELS[i]}:{np.mean(lab == i) * 100:.0f}%" for i in range(len(LABELS))
                             if lab.size and np.any(lab == i))
             print(f"{pid:24s} {len(s) / n_ep:7.1f} {r['n'][0]:6.3f} {r['n'][1]:6.3f} {r['n'][2]:6.3f} "
                   f"{s.mean() * 100:9.1f} {s.std() * 100:7.1f} {r['info'] / info_tot * 100:6.1f} "
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
             info = sum(r["info"] for r in dt)
             pull = sum(r["pull"] for r in dt)
             lab = np.concatenate([np.concatenate(r["lab"]) for r in dt if r["lab"]]) if closest else np.zeros(0)
-            hits = " ".join(f"{LABELS[i]}:{np.mean(lab == i) * 100:.0f}%" for i in range(5)
+            hits = " ".join(f"{LABELS[i]}:{np.mean(lab == i) * 100:.0f}%" for i in range(len(LABELS))
                             if lab.size and np.any(lab == i))
             print(f"{'DTM (' + str(len(dt)) + ' cells)':24s} {len(s) / n_ep:7.1f} {'':6s} {'':6s} {'':6s} "
                   f"{s.mean() * 100:9.1f} {s.std() * 100:7.1f} {info / info_tot * 100:6.1f} "
