@@ -37,7 +37,7 @@ class WorldEffects(_Frozen):
 
     Sizes given as (lo, hi) are drawn uniformly per object. Object counts (trees, cars, ...) are per world;
     the defaults here are the urban canyon's, the other worlds override them (InnerCourtyardWorld,
-    CityGMLWorld). `WorldEffects.none()` switches every effect off (true world = model + flat terrain).
+    CityGMLWorld). `WorldEffects.none()` switches every effect off (true world = model + smooth terrain).
     """
 
     facade_offset_sigma_m: float = Field(0.03, ge=0)      # per-wall shift along its normal, N(0, sigma)
@@ -110,9 +110,8 @@ class WorldEffects(_Frozen):
         """Every effect off: walls exactly on the model, no openings, overhangs, roughness or objects."""
         return cls(facade_offset_sigma_m=0.0, facade_tilt_sigma_deg=0.0, window_recess_m=0.0,
                    window_interior_probability=0.0, entrance_recess_probability=0.0, balcony_probability=0.0,
-                   loggia_probability=0.0,
-                   oriel_probability=0.0, shop_front_probability=0.0, relief_probability=0.0,
-                   downpipe_probability=0.0, roof_overhang_m=0.0,
+                   loggia_probability=0.0, oriel_probability=0.0, shop_front_probability=0.0,
+                   relief_probability=0.0, downpipe_probability=0.0, roof_overhang_m=0.0,
                    terrain_roughness_sigma_m=0.0, parked_cars=0, clutter_objects=0, bicycles=0, containers=0,
                    material_stacks=0, trees=0, bushes=0)
 
@@ -120,7 +119,7 @@ class WorldEffects(_Frozen):
 class UrbanCanyonWorld(_Frozen):
     """A straight street with continuous rows of row houses; facades almost all parallel to the street.
 
-    Each house is its own LoD-2 building (own walls, as in the NRW tiles: a row of 6-10 m wide houses, not
+    Each house is its own LoD-2 building (own walls, as in the NRW tiles: a row of 5-9.5 m wide houses, not
     one long block); the east row has house edges (setbacks) and protruding bays: the transverse facades.
     """
 
@@ -147,9 +146,9 @@ class UrbanCanyonWorld(_Frozen):
 class InnerCourtyardWorld(_Frozen):
     """A closed, extensive courtyard: a ring of LoD-2 row houses around a yard with a gently sloping terrain.
 
-    The yard sides of the houses carry annexes (BuildingParts): narrow stair towers up to below the eave
-    and one-storey extensions; a row of garages (separate buildings, in the model) stands on the north side.
-    Not in the model: trees in the middle of the yard, shrubs, cars, bicycle stands, containers, material.
+    The yard sides of the houses carry annexes: in the model narrow stair towers up to below the eave and
+    one-storey extensions (BuildingParts); not in the model steel balcony towers added later, trees in the
+    middle of the yard, shrubs, cars, bicycle stands, containers, material (optional: garages, sheds, hedges).
     """
 
     kind: Literal["inner_courtyard"] = "inner_courtyard"
@@ -175,14 +174,11 @@ class InnerCourtyardWorld(_Frozen):
     # trees in the middle of the yard (east, north m), clear of the drone's loop; effects.trees of them are planted
     tree_positions_m: tuple[tuple[float, float], ...] = ((-6.5, 1.0), (6.0, -1.5), (0.0, 4.5), (-1.0, -3.5),
                                                          (11.0, 3.0))
-    effects: WorldEffects = WorldEffects(parked_cars=3, curb_height_m=0.0, sidewalk_width_m=0.0,
-                                         clutter_objects=0, shop_front_probability=0.0, relief_probability=0.0,
-                                         bicycles=8,
-                                         containers=2, material_stacks=5, trees=3, bushes=12,
-                                         window_interior_probability=0.8,
-                                         balcony_probability=0.35, loggia_probability=0.35,
-                                         tree_crown_radius_m=(3.0, 4.0),
-                                         tree_crown_base_m=(2.5, 3.5), tree_crown_height_m=(6.0, 8.0))
+    effects: WorldEffects = WorldEffects(
+        curb_height_m=0.0, sidewalk_width_m=0.0, shop_front_probability=0.0, window_interior_probability=0.8,
+        balcony_probability=0.35, loggia_probability=0.35, parked_cars=3, clutter_objects=0, bicycles=8,
+        containers=2, material_stacks=5, trees=3, bushes=12, tree_crown_radius_m=(3.0, 4.0),
+        tree_crown_base_m=(2.5, 3.5), tree_crown_height_m=(6.0, 8.0))
 
 
 class CityGMLWorld(_Frozen):
