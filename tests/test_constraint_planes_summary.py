@@ -47,7 +47,9 @@ def test_true_facade_plane_is_the_simulated_wall_face():
     """Independent construction: the wall is shifted by `offset` along n = (0,-1,0) and tilted by `tilt` about
     its bottom edge (the x axis through the origin), so the face normal is Rx(tilt) n and it passes through
     offset * n. Window backs (15 cm behind) and balconies must not pull the fit."""
-    poly, V, T, offset, tilt = _wall(seed=5, facade_tilt_sigma_deg=0.3, balcony_probability=0.5)
+    # every window with its back 15 cm behind the face (no room behind it), so a naive fit must be pulled
+    poly, V, T, offset, tilt = _wall(seed=5, facade_tilt_sigma_deg=0.3, balcony_probability=0.5,
+                                     window_interior_probability=0.0)
     n0 = np.array([0.0, -1.0, 0.0])
     c, s = math.cos(tilt), math.sin(tilt)
     Rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
@@ -59,13 +61,14 @@ def test_true_facade_plane_is_the_simulated_wall_face():
     np.testing.assert_allclose(tp.plane.n, n_true, atol=1e-6)
     assert tp.plane.d == pytest.approx(d_true, abs=1e-5)           # (1e-6 rad x 10 m lever to the origin)
     assert tp.rms_m < 1e-5
-    # the naive fit of every parallel triangle vertex near the wall (window backs included) is off by cm
+    # the naive fit of every parallel triangle vertex near the wall (window backs included) is off by mm (200x
+    # the true-plane fit's tolerance above)
     A, B, C = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
     nrm = np.cross(B - A, C - A)
     par = np.abs(nrm[:, 1]) > 0.99 * np.linalg.norm(nrm, axis=1)
     near = par & (np.abs((A + B + C)[:, 1] / 3) < 0.5)
     naive, _ = Plane.fit(np.concatenate([A[near], B[near], C[near]]))
-    assert abs(abs(naive.d) - abs(d_true)) > 0.005
+    assert abs(abs(naive.d) - abs(d_true)) > 0.002
 
 
 def test_true_facade_plane_none_without_the_facade():

@@ -149,6 +149,15 @@ curb_height_m = 0.0
 sidewalk_width_m = 0.0
 parked_cars = 0
 clutter_objects = 0
+window_interior_probability = 0.0
+entrance_recess_probability = 0.0
+loggia_probability = 0.0
+oriel_probability = 0.0
+shop_front_probability = 0.0
+downpipe_probability = 0.0
+bicycles = 0
+trees = 0
+bushes = 0
 """
 EXACT_POSE = """
 [simulation.poses.riegl]

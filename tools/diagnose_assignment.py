@@ -28,7 +28,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-LABELS = ("terrain", "wall", "roof", "detail", "clutter", "fault")
+LABELS = ("terrain", "wall", "roof", "detail", "clutter", "vegetation", "interior", "unmodelled", "fault")
 
 
 def _true_world_labels(scenario: Path, dataset):
