@@ -56,6 +56,11 @@ class AssignmentConfig(_Frozen):
     gate_k_sigma: float = Field(3.0, gt=0)
     generalisation_allowance_m: float = Field(0.15, ge=0)
     max_gate_m: float = Field(1.0, gt=0)
+    # state-uncertainty gate cap (objectspace/assignment.py, "Gate cap"; docs/decisions.md #24; 0 = off):
+    # max_gate_m caps the gates the process noise widens; when the state itself is uncertain before the
+    # prediction (Sigma_xx,0 at the first epoch, a long stretch without planes) the cap is raised to
+    # min(max_state_gate_m, gate_k_sigma * sigma_state + generalisation_allowance_m)
+    max_state_gate_m: float = Field(1.5, ge=0)
     polygon_buffer_m: float = Field(0.2, ge=0)
     min_points_per_plane: int = Field(5, ge=1)
     mad_k: float = Field(3.0, gt=0)
@@ -83,6 +88,14 @@ class AssignmentConfig(_Frozen):
     # consensus_points points; facades whose mean residual then exceeds the allowance + k sigma are dropped
     facade_consensus: bool = False
     consensus_points: int = Field(10, ge=1)
+    # temporal facade test (the batch smoother's re-assignment rounds; robust_gates.py step 3): every facade's
+    # sightings (epoch, facade) seen from the trajectory estimated without that facade; a sighting whose mean
+    # residual lies IN FRONT of the facade's own wall (located from the back over its sightings) by more than
+    # max(generalisation_allowance_m, temporal_k * sqrt(scale^2 + pose variance)) is an occluder and dropped
+    # (facades with at least temporal_min_sightings sightings; one elimination of the graph per facade)
+    temporal_test: bool = False
+    temporal_k: float = Field(3.0, gt=0)
+    temporal_min_sightings: int = Field(5, ge=2)
 
 
 class ConstraintConfig(_Frozen):

@@ -31,7 +31,7 @@ from georef_fg.checkpoint import (MANIFEST_SUFFIX, EpochCheckpoint, code_digest,
 from georef_fg.config import EstimationConfig, deg, load_estimation_config
 from georef_fg.errors import ConfigError, DataError, EstimationError, GeorefError
 from georef_fg.estimators.base import (Assigner, Epoch, EstimationContext, EstimationResult, Estimator,
-                                       InitialState, PoseObservation)
+                                       InitialState, PoseObservation, assign_with_cap)
 from georef_fg.estimators.registry import ESTIMATORS, get_estimator
 from georef_fg.io import results as rio
 
@@ -519,11 +519,13 @@ class RecordingAssigner:
         K = len(self._epochs)
         # the inputs of each epoch's last call, (K,) / (K,3) / (K,3) / (K,6,6): saved with the epoch
         # checkpoints so that a resumed run re-creates the assignments of the epochs before it (replay())
+        # (K,) raised gate cap of the call (m; NaN: none, objectspace.assignment.state_gate_cap)
         self.inputs = {"called": np.zeros(K, dtype=bool), "t": np.zeros((K, 3)), "theta": np.zeros((K, 3)),
-                       "cov": np.zeros((K, 6, 6))}
+                       "cov": np.zeros((K, 6, 6)), "gate_cap": np.full(K, np.nan)}
 
-    def assign(self, points_b: np.ndarray, pose: Any, pose_cov: np.ndarray) -> Any:
-        a = self.inner.assign(points_b, pose, pose_cov)
+    def assign(self, points_b: np.ndarray, pose: Any, pose_cov: np.ndarray, gate_cap_m: float | None = None
+               ) -> Any:
+        a = assign_with_cap(self.inner, points_b, pose, pose_cov, gate_cap_m)
         self.n_calls += 1
         k = self._index.get(id(points_b))
         if k is not None and self._epochs[k].points_b is points_b:
@@ -533,6 +535,7 @@ class RecordingAssigner:
             inp["t"][k] = pose.t
             inp["theta"][k] = pose.theta
             inp["cov"][k] = np.nan if pose_cov is None else pose_cov
+            inp["gate_cap"][k] = np.nan if gate_cap_m is None else gate_cap_m
         else:
             self.unmatched += 1
         return a
@@ -547,8 +550,10 @@ class RecordingAssigner:
         n = 0
         for k in np.flatnonzero(inp["called"][:upto]):
             cov = inp["cov"][k]
-            a = self.inner.assign(self._epochs[k].points_b, Pose(inp["t"][k].copy(), inp["theta"][k].copy()),
-                                  None if np.isnan(cov).all() else cov.copy())
+            cap = inp["gate_cap"][k] if "gate_cap" in inp else np.nan
+            a = assign_with_cap(self.inner, self._epochs[k].points_b,
+                                Pose(inp["t"][k].copy(), inp["theta"][k].copy()),
+                                None if np.isnan(cov).all() else cov.copy(), None if np.isnan(cap) else float(cap))
             self.assignments[k] = (a.points_b, a.normals, a.sigma_m)
             n += 1
         return n

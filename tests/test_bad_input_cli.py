@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import re
 import shutil
@@ -156,8 +155,11 @@ def test_empty_epochs_are_prediction_only(ds, tmp_path):
         assert len(rows) == 6
         n = [int(r["n_points"]) for r in rows]
         assert n[2] == n[3] == 0 and min(n[:2] + n[4:]) > 0, n
-        # prediction only: the position sigma grows over the empty epochs, and shrinks again after
-        s = [math.hypot(float(r["sigma_east"]), float(r["sigma_north"])) for r in rows]
+        # prediction only: the up sigma (fixed by the DTM points from the first epoch on; the pose information's
+        # 1 m adds next to nothing) grows over the empty epochs by the process noise, and shrinks again after.
+        # (Not the horizontal sigma: along the street the first epochs rest on the pose information while the
+        # raised start gates make the transverse walls ambiguous, decisions.md #24, so it shrinks at every epoch.)
+        s = [float(r["sigma_up"]) for r in rows]
         assert s[3] > s[2] > s[1] and s[4] < s[3], s
     no_nan_anywhere(out)
 

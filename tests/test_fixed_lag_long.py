@@ -66,3 +66,14 @@ def test_deep_size_counts_shared_objects_once():
     assert one >= a.nbytes
     assert bench.deep_size([a, a, (a,)]) - one < 200     # the same array again: only the containers' slots
     assert bench.deep_size([a, np.zeros(1000)]) - one >= a.nbytes
+
+
+def test_memory_helpers():
+    k = np.arange(0, 5000, 500, dtype=float)
+    assert abs(bench.slope_per_1000(k, 400.0 + 0.0025 * k) - 2.5) < 1e-9      # 2.5 MB per 1000 epochs
+    assert bench.slope_per_1000(k[:2], k[:2]) is None
+    y = 400.0 + 0.001 * k
+    y[3] = np.nan                                                              # a missing reading is skipped
+    assert abs(bench.slope_per_1000(k, y) - 1.0) < 1e-9
+    if bench.heap_in_use_mb() is not None:                                     # glibc
+        assert bench.heap_in_use_mb() > 0 and bench.rss_trimmed_mb() > 0

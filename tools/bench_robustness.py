@@ -18,13 +18,17 @@ Datasets (simulated once, cached in results/.cache; same seed, world, trajectory
                  information a perfect clutter filter would keep; its rise is what the lost wall points cost
   fault-wall     scenarios/faults/urban_canyon_artificial_clutter_facade_moved.toml: 20 % of the WALL points are
                  clutter (20 % of the wall area; ~12 % of all points) + the same moved facade
+  oracle-wall    (--datasets oracle_facade, not run by default) the fault-wall dataset with its clutter points
+                 removed (the moved facade kept)
   burst          scenarios/faults/urban_canyon_artificial_pose_burst.toml (pose information +100 m east, 10-11 s)
-Each dataset is run with three settings of the scenario's estimation config:
+Each dataset is run with these settings of the scenario's estimation config (--settings; default the first three):
   non-robust  as in the scenario file;
   kernels     graph.robust_kernel = --kernel on the point factors (per facade group), graph.robust_pose_prior
               = true, iekf.innovation_gate_k = --gate-k;
   robust      kernels + the robust gates of the assignment (assignment.occluder_test = true,
-              assignment.facade_consensus = true; georef_fg/objectspace/robust_gates.py).
+              assignment.facade_consensus = true, assignment.temporal_test = true: the smoother's temporal
+              facade test; georef_fg/objectspace/robust_gates.py);
+  robust-epoch  robust without the temporal facade test (the per-epoch gates only; not run by default).
 Printed per estimator and setting: 3-D RMSE (laser tracker reference) of the clean run and of every faulted
 dataset with its rise over the clean run of the same setting (%), and the maximum 3-D position deviation of the
 burst run from the clean run (cm, over all epochs, so during and after the burst; the burst epochs must be
@@ -47,16 +51,19 @@ SCENARIOS = {"clean": REPO / "scenarios" / "urban_canyon_artificial.toml",
              "faulted_facade": REPO / "scenarios" / "faults" / "urban_canyon_artificial_clutter_facade_moved.toml",
              "burst": REPO / "scenarios" / "faults" / "urban_canyon_artificial_pose_burst.toml"}
 #: faulted datasets of the table: (dataset key, column label)
-FAULTED = (("faulted", "fault"), ("oracle", "oracle"), ("faulted_facade", "fault-wall"))
+FAULTED = (("faulted", "fault"), ("oracle", "oracle"), ("faulted_facade", "fault-wall"),
+           ("oracle_facade", "oracle-wall"))
 
 
-def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True):
-    """The "kernels" (gates=False) or "robust" settings of the module docstring."""
+def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True, temporal: bool = True):
+    """The "kernels" (gates=False), "robust" or "robust-epoch" (temporal=False) settings of the module
+    docstring."""
     graph = cfg.graph.model_copy(update={"robust_kernel": kernel, "robust_pose_prior": True})
     iekf = cfg.iekf.model_copy(update={"innovation_gate_k": gate_k})
     upd = {"graph": graph, "iekf": iekf}
     if gates:
-        upd["assignment"] = cfg.assignment.model_copy(update={"occluder_test": True, "facade_consensus": True})
+        upd["assignment"] = cfg.assignment.model_copy(update={"occluder_test": True, "facade_consensus": True,
+                                                              "temporal_test": temporal})
     return cfg.model_copy(update=upd)
 
 
@@ -101,12 +108,16 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
     wanted.add("clean")
     if "oracle" in wanted:
         wanted.add("faulted")
+    if "oracle_facade" in wanted:
+        wanted.add("faulted_facade")
     sc0 = load_scenario(SCENARIOS["clean"])
     seeds = list(seeds) if seeds else [sc0.seed]
     all_settings = {"non-robust": sc0.estimation,
                     "kernels": robust_config(sc0.estimation, gate_k, kernel, gates=False),
-                    "robust": robust_config(sc0.estimation, gate_k, kernel)}
-    settings = {k: v for k, v in all_settings.items() if setting_names is None or k in setting_names}
+                    "robust": robust_config(sc0.estimation, gate_k, kernel),
+                    "robust-epoch": robust_config(sc0.estimation, gate_k, kernel, temporal=False)}
+    settings = {k: v for k, v in all_settings.items()
+                if (setting_names is None and k != "robust-epoch") or (setting_names and k in setting_names)}
     clutter: dict = {}
     runs: dict = {}
     positions: dict = {}
@@ -124,10 +135,11 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
                     "clutter_kind", "clutter_share", "clutter_share_of", "clutter_share_written",
                     "clutter_coverage")}
             datasets_s[ds_name] = (dataset, ds_path, sc, scen)
-            if ds_name == "faulted" and "oracle" in wanted:
-                oracle = without_clutter(dataset, datasets_s["clean"][0])
-                if oracle is not None:
-                    datasets_s["oracle"] = (oracle, ds_path, sc, scen)
+            for fk, ok in (("faulted", "oracle"), ("faulted_facade", "oracle_facade")):
+                if ds_name == fk and ok in wanted:
+                    oracle = without_clutter(dataset, datasets_s["clean"][0])
+                    if oracle is not None:
+                        datasets_s[ok] = (oracle, ds_path, sc, scen)
         for ds_name, (dataset, ds_path, sc, scen) in datasets_s.items():
             if datasets and ds_name not in datasets and ds_name != "clean":
                 continue
@@ -184,9 +196,9 @@ def format_table(result: dict) -> str:
     def cm(v):
         return f(None if v is None else 100 * v, ".2f")
 
-    head = f"{'seed':<7}{'estimator':<10}{'setting':<12}{'clean cm':>9}"
+    head = f"{'seed':<7}{'estimator':<10}{'setting':<14}{'clean cm':>9}"
     for _, label in FAULTED:
-        head += f"{label + ' cm':>14}{'rise %':>9}"
+        head += f"{label + ' cm':>16}{'rise %':>9}"
     head += f"{'burst max dev cm':>18}"
     lines = [f"urban canyon (artificial pose), epochs {result['epochs'] or 'all'}; burst = "
              f"{result['burst']['pose_outlier_m']} m for {result['burst']['pose_outlier_duration_s']} s at "
@@ -203,9 +215,9 @@ def format_table(result: dict) -> str:
                  "filter keeps)")
     lines += [head, "-" * len(head)]
     for r in result["table"]:
-        line = f"{r['seed']:<7}{r['estimator']:<10}{r['setting']:<12}{cm(r['rmse_clean_m']):>9}"
+        line = f"{r['seed']:<7}{r['estimator']:<10}{r['setting']:<14}{cm(r['rmse_clean_m']):>9}"
         for key, _ in FAULTED:
-            line += f"{cm(r.get(f'rmse_{key}_m')):>14}{f(r.get(f'rise_{key}_percent'), '+.1f'):>9}"
+            line += f"{cm(r.get(f'rmse_{key}_m')):>16}{f(r.get(f'rise_{key}_percent'), '+.1f'):>9}"
         line += f"{cm(r['burst_max_dev_m']):>18}"
         lines.append(line)
     return "\n".join(lines)
@@ -217,8 +229,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="epochs per run (burst at 10-11 s needs > 1100; 0: all 2482)")
     ap.add_argument("--seeds", default="", help="comma-separated simulation seeds (default: the scenarios' 20201)")
     ap.add_argument("--datasets", default="",
-                    help="comma-separated subset of clean,faulted,oracle,faulted_facade,burst (default: all)")
-    ap.add_argument("--settings", default="", help="comma-separated subset of non-robust,kernels,robust")
+                    help="comma-separated subset of clean,faulted,oracle,faulted_facade,oracle_facade,burst "
+                         "(default: all but oracle_facade)")
+    ap.add_argument("--settings", default="",
+                    help="comma-separated subset of non-robust,kernels,robust,robust-epoch (default: the first 3)")
     ap.add_argument("--estimators", default="smoother,iekf,isam2")
     ap.add_argument("--gate-k", type=float, default=3.0, help="IEKF innovation gate (robust setting)")
     ap.add_argument("--kernel", default="huber", choices=("huber", "cauchy"))

@@ -76,9 +76,27 @@ class Assignment:
 
 
 class Assigner(Protocol):
-    """Assigns body-frame points to planes, given a predicted pose and its 6x6 covariance."""
+    """Assigns body-frame points to planes, given a predicted pose and its 6x6 covariance (and optionally a
+    raised gate cap, objectspace.assignment.state_gate_cap; callers pass it only when it is not None)."""
 
-    def assign(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray) -> Assignment: ...
+    def assign(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray, **kw: Any) -> Assignment: ...
+
+
+def state_gate_cap(assigner: Any, state_cov: FloatArray | None) -> float | None:
+    """The raised gate cap (m) for an epoch whose state covariance before the prediction is `state_cov`
+    ((n,n), n >= 3, position block first, m^2), or None (feature off, unknown assigner, or no raise needed).
+    Any Assigner without `gate_cap_for_state` (test doubles) gets None."""
+    f = getattr(assigner, "gate_cap_for_state", None)
+    return None if f is None or state_cov is None else f(state_cov)
+
+
+def assign_with_cap(assigner: Any, points_b: FloatArray, pose: Pose, pose_cov: FloatArray,
+                    gate_cap_m: float | None) -> Assignment:
+    """assigner.assign(...), with `gate_cap_m=` only when a cap is raised (Assigners without the keyword keep
+    working while the feature is off)."""
+    if gate_cap_m is None:
+        return assigner.assign(points_b, pose, pose_cov)
+    return assigner.assign(points_b, pose, pose_cov, gate_cap_m=gate_cap_m)
 
 
 @dataclass(frozen=True)
@@ -112,7 +130,9 @@ class EstimationResult:
     n_points, n_planes, iterations (K,) int; runtime_s: wall time including assignment;
     complete: False if the run ended early (then K < epochs given); diagnostics: free-form per-estimator
     data (arrays of length K or scalars); assigned_points_w: optional list of (M_k,3) world points
-    of the assigned points per epoch (for the point clouds).
+    of the assigned points per epoch (for the point clouds); assigned_plane_ids: per epoch the frozenset of
+    plane ids used -- a tuple, or (graph estimators) a compact `graph.builder.PlaneIdSets` sequence with the
+    same len / indexing / iteration / equality (decisions.md #26).
     """
 
     name: str
@@ -126,7 +146,7 @@ class EstimationResult:
     runtime_s: float
     complete: bool = True
     diagnostics: dict[str, Any] = field(default_factory=dict)
-    assigned_plane_ids: tuple[frozenset[str], ...] = ()
+    assigned_plane_ids: Sequence[frozenset[str]] = ()
 
     @property
     def epochs(self) -> int:

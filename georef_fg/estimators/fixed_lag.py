@@ -10,7 +10,9 @@ update: docs/decisions.md #20).
 The same epoch loop as the iSAM2 filter (georef_fg.estimators.graph.incremental), with variables older than the
 lag marginalised. Output per epoch: its pose and marginal just before it leaves the lag window (it has then
 seen the data up to lag seconds later), or the final window's estimate for the last epochs. Cost and memory per
-epoch are constant (the window holds lag/dt epochs).
+epoch are constant (the window holds lag/dt epochs); the outputs are kept as compact columns
+(graph.builder.PoseEstimates / EpochRecords, ~0.6 KB per epoch) and the filtered estimates only for the epochs
+still in the window (tools/bench_fixed_lag_long.py measures the memory).
 """
 from __future__ import annotations
 
@@ -36,15 +38,13 @@ class FixedLagSmoother:
         r = run_incremental(epochs, ctx, lag, self.name, progress, record_leaving=True, backend=self.backend)
         K = len(r.records)
         if r.error is not None:                       # epochs still in the window: their filtered estimate
-            for k in range(K):
-                r.leaving.setdefault(k, r.filtered[k])
-        out = [r.leaving[k] for k in range(K)]
-        t, th, C = zip(*out) if K else ((), (), ())
-        diagnostics: dict = {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int), "lag_s": lag,
+            for k in r.leaving.missing(K).tolist():   # (the loop keeps the filtered rows of the window epochs)
+                r.leaving[k] = r.filtered[k]
+        t, th, C = r.leaving.arrays(K)
+        diagnostics: dict = {"n_rejected": r.records.column("n_rejected", K).astype(int), "lag_s": lag,
                              "n_downweighted": r.downweighted}
         if r.error is not None:
             diagnostics["error"] = str(r.error)
         diagnostics.update(incremental_plane_diagnostics(r))      # constraint-facade planes (if any)
         complete = r.error is None and K == len(epochs)
-        return make_result(self.name, r.records, list(t), list(th), list(C), r.iterations, r.runtime_s, complete,
-                           diagnostics)
+        return make_result(self.name, r.records, t, th, C, r.iterations, r.runtime_s, complete, diagnostics)

@@ -36,7 +36,7 @@ from georef_fg.config import EstimationConfig
 from georef_fg.conventions import FloatArray, Pose, euler_rate_jacobians, euler_to_matrix
 from georef_fg.errors import ConfigError, EstimationError
 from georef_fg.estimators.base import (Assignment, Epoch, EstimationContext, EstimationResult, PoseObservation,
-                                       ProgressCallback)
+                                       ProgressCallback, assign_with_cap, state_gate_cap)
 from georef_fg._numba import kernel_array, use_kernels
 from georef_fg.estimators import iekf_kernels as _k
 from georef_fg.estimators.state import (KINEMATIC_DIM, PLANE_DIM, StateLayout, SystemModel, effective_dt, grow,
@@ -401,6 +401,8 @@ class _Run:
     # -------------------------------------------------------------------------------------------- one epoch
     def step(self, ep: Epoch) -> dict:
         lay = self.layout
+        # the state's own uncertainty before the prediction may raise the gate cap (assignment, "Gate cap")
+        cap = state_gate_cap(self.ctx.assigner, self.P[lay.pos, lay.pos]) if ep.points_b.shape[0] else None
         if self.t_prev is not None:
             dt = effective_dt(self.t_prev, ep.time_s, self.ctx.dt_s)
             if self.fused:                          # the same F, Q in one kernel call
@@ -413,7 +415,7 @@ class _Run:
                 "pose_gated": 0, "plane_ids": frozenset()}
         if ep.points_b.shape[0]:
             pose = Pose(self.x[lay.pos].copy(), self.x[lay.rot].copy())
-            asg = self.ctx.assigner.assign(ep.points_b, pose, self.P[lay.pose, lay.pose].copy())
+            asg = assign_with_cap(self.ctx.assigner, ep.points_b, pose, self.P[lay.pose, lay.pose].copy(), cap)
         else:
             asg = Assignment.empty()
         info["rejected"] = int(asg.n_rejected)

@@ -13,7 +13,11 @@
    points whose plane changed is >= graph.smoother_assignment_change, rebuild the graph with the new assignment
    and re-optimise (at most graph.smoother_max_rounds rounds). The epochs are re-assigned on two threads
    (assign_threads: the fused-kernel PlaneAssigner only; its kernels release the GIL), change counts included:
-   the same calls as one after the other, the same result (tested).
+   the same calls as one after the other, the same result (tested). With assignment.temporal_test the new
+   assignments of all epochs then pass the temporal facade test (objectspace/robust_gates.py step 3: each
+   facade's sightings seen from the solution without that facade; occluder sightings dropped) before the change
+   is counted; diagnostics temporal_dropped_sightings / temporal_dropped_points per round, temporal_s (its
+   time, part of assign_s).
 4. Marginal covariances of all poses (the same Bayes tree when the last round kept the graph), Pose3 tangent ->
    [t, theta Euler].
 
@@ -312,14 +316,16 @@ def assign_threads(assigner: Any, epochs: Sequence[Epoch] | None = None) -> int:
 
 def reassign(epochs: Sequence[Epoch], assigner: Any, sol: BatchSolution, old: Sequence[Assignment],
              tracker: "AssignmentTracker", pool: ThreadPoolExecutor | None, marginals: list[np.ndarray],
-             tm: dict[str, float]):
+             tm: dict[str, float], post: Any = None):
     """Iterator over (new Assignment, tracker.change(k, old[k], new)) of every epoch k, in epoch order: the
     assignment with its smoothed pose X(k) in sol.values and marginal covariance sol.marginal(X(k)) (Pose3
     tangent, converted to [t, theta Euler]; appended to `marginals`, their time added to tm["marginals_s"]).
     With `pool`, the assigner calls and change counts run on its threads (the same calls, hence the same
     results: each is a deterministic function of its inputs; the tracker is thread-safe for distinct epochs);
     the marginals and poses are computed before (overlapping them with the workers measured no faster: both
-    need the GIL)."""
+    need the GIL). post: None, or a function (assignments of all epochs, their smoothed Poses) -> assignments
+    applied to all epochs' new assignments before the change counts (the temporal facade test); the result is
+    then a list."""
     def inputs():
         for k, ep in enumerate(epochs):
             t = time.perf_counter()
@@ -333,7 +339,12 @@ def reassign(epochs: Sequence[Epoch], assigner: Any, sol: BatchSolution, old: Se
         a = assigner.assign(*inp[1:])
         return a, tracker.change(inp[0], old[inp[0]], a)
 
-    return map(one, inputs()) if pool is None else pool.map(one, list(inputs()))
+    if post is None:
+        return map(one, inputs()) if pool is None else pool.map(one, list(inputs()))
+    inp = list(inputs())
+    run_map = map if pool is None else pool.map
+    new = post(list(run_map(lambda i: assigner.assign(*i[1:]), inp)), [i[2] for i in inp])
+    return list(zip(new, run_map(lambda k: tracker.change(k, old[k], new[k]), range(len(new)))))
 
 
 def _same_initial(a, b) -> bool:
@@ -441,13 +452,24 @@ class BatchSmoother:
             n_threads = assign_threads(ctx.assigner, epochs) if gcfg.smoother_max_rounds > 1 else 1
             pool = ThreadPoolExecutor(n_threads, thread_name_prefix="reassign") if n_threads > 1 else None
             diagnostics["assign_threads"] = n_threads
+            post, temporal = None, []
+            if ctx.config.assignment.temporal_test:      # robust_gates.py step 3 (issue 8)
+                from georef_fg.objectspace import robust_gates
+
+                def post(asgs, poses):          # the current graph, solution and its assignments
+                    t1 = time.perf_counter()
+                    out, st = robust_gates.leave_facade_out_test(graph, sol.values, assignments, asgs,
+                                                                 gcfg.robust_kernel, gcfg.robust_k,
+                                                                 ctx.config.assignment)
+                    temporal.append((st, time.perf_counter() - t1))
+                    return out
             while rounds < gcfg.smoother_max_rounds:
                 t = time.perf_counter()
                 m0 = tm["marginals_s"]
                 new_asg, n_changed, n_total, marg = [], 0, 0, []
                 if tracker is None:
                     tracker = AssignmentTracker(eps)
-                for a, (c, n) in reassign(eps, ctx.assigner, sol, assignments, tracker, pool, marg, tm):
+                for a, (c, n) in reassign(eps, ctx.assigner, sol, assignments, tracker, pool, marg, tm, post):
                     n_changed += c
                     n_total += n
                     new_asg.append(a)
@@ -478,6 +500,10 @@ class BatchSmoother:
             diagnostics["n_rejected"] = np.array([rec.n_rejected for rec in records], dtype=int)
             diagnostics["n_downweighted"] = count_graph(graph.factors, sol.values, K, gcfg)   # at the solution
             diagnostics["assignment_change"] = np.array(changes)
+            if temporal:                                 # per re-assignment round
+                diagnostics["temporal_dropped_sightings"] = np.array([st.n_dropped for st, _ in temporal])
+                diagnostics["temporal_dropped_points"] = np.array([st.n_dropped_points for st, _ in temporal])
+                diagnostics["temporal_s"] = float(sum(dt for _, dt in temporal))      # included in assign_s
             diagnostics["rounds"] = rounds
             diagnostics["gn_iterations"] = int(sum(gn_its))
             diagnostics["graph_passes"] = int(passes)

@@ -77,6 +77,17 @@ and over the assigned planes to name them):
 6. **Minimum support.** Planes with fewer than min_points_per_plane (model) / min_dtm_points_per_cell (DTM)
    surviving points are dropped: a handful of points cannot tell a plane from clutter and adds little.
 
+**Gate cap from the state's own uncertainty** (`max_state_gate_m`, 1.5 m; 0 = off): max_gate_m caps gates that
+the process noise Sigma_ww widens (decision #18: the courtyard's Table 5.2 Sigma_ww puts every gate at the
+cap while the real prediction error is ~5 cm). The estimators pass, per epoch, the covariance of the state
+*before* the prediction (at the first epoch Sigma_xx,0; after a stretch without planes the grown posterior);
+`gate_cap_for_state` turns it into the cap
+    cap = min(max_state_gate_m, gate_k_sigma * sigma_state + generalisation_allowance_m),
+sigma_state = sqrt(largest eigenvalue of its 3x3 position block), used where it exceeds max_gate_m (rounded
+up to 0.1 m). Without it a start 1.2 m off (a 2 sigma draw of Sigma_xx,0 = 0.5 m) finds no wall or ground
+inside the 0.5 m courtyard cap, and the IEKF stays a metre off for 15 epochs. A raised cap runs an assigner
+built for it (the grid reach depends on the cap; built on first use, kept per cap).
+
 Speed: with numba installed the per-point loops run in `assignment_kernels` (one pass over the points per step
 instead of ~250 numpy calls per assign()); the numpy code in this module stays the reference
 (`PlaneAssigner(kernels=False)`, module flag USE_KERNELS, environment GEOREF_FG_NO_NUMBA=1). With the facade
@@ -101,13 +112,13 @@ import numpy as np
 from georef_fg.config import AssignmentConfig, MeasurementNoise
 from georef_fg.conventions import FloatArray, Pose, world_angular_rate_matrix
 from georef_fg.errors import ConfigError
-from georef_fg.estimators.base import Assignment
+from georef_fg.estimators.base import Assignment, assign_with_cap, state_gate_cap  # noqa: F401 (re-exported)
 from georef_fg._numba import use_kernels
 from georef_fg.objectspace import assignment_kernels as _k
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PlaneAssigner", "AssignmentStats", "pose_normal_jacobian", "predicted_sigma",
+__all__ = ["PlaneAssigner", "AssignmentStats", "state_gate_cap", "assign_with_cap", "pose_normal_jacobian", "predicted_sigma",
            "group_median", "robust_inliers", "PolygonIndex", "FacadeGrid", "MAD_SCALE_FLOOR_M",
            "surface_outliers", "attitude_sigma"]
 
@@ -124,6 +135,10 @@ _PREFILL_CELLS = 250_000
 #: False selects the numpy reference path everywhere.
 USE_KERNELS = True
 _EYE6 = np.eye(6)
+# raised gate caps (max_state_gate_m) are rounded up to this step (m), so only a few assigners are ever built
+_STATE_CAP_STEP_M = 0.1
+
+
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -818,6 +833,8 @@ class PlaneAssigner:
         for f in facades:
             if f.id in cset and f.kind not in self._kinds:
                 log.warning("constraint facade %s is a %s, which the assignment does not use", f.id, f.kind)
+        self._constraint_facades = tuple(constraint_facades)
+        self._raised: dict[float, "PlaneAssigner"] = {}   # assigners for raised gate caps (max_state_gate_m)
         self._facade_ids = tuple(ids)
         self._facade_kind = tuple("constraint" if i in cset else "model" for i in ids)
         self._has_facades = any(f.kind in self._kinds for f in facades)
@@ -855,6 +872,10 @@ class PlaneAssigner:
             self._cell_planes(np.arange(n_cells))
         # kernels: the whole assign() in three kernel calls where the configuration allows (FusedAssigner)
         self._fused = _k.FusedAssigner(self) if _k.FusedAssigner.applies(self) else None
+        # warm-up: the assigners of every raised cap gate_cap_for_state can return (~0.03-0.05 s each), now
+        # and not inside the first (timed) epochs
+        for cap in self._raised_caps():
+            self._raised_assigner(cap)
 
     @classmethod
     def from_config(cls, model: Any, dtm: Any | None, config: Any) -> "PlaneAssigner":
@@ -1064,13 +1085,59 @@ class PlaneAssigner:
                                 self.cfg.max_surface_angle_deg, 2.0 * self.cfg.generalisation_allowance_m,
                                 attitude_sigma(C, E), self.cfg.gate_k_sigma, 0.25 * self.cfg.voxel_size_m)
 
-    def assign(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray) -> Assignment:
-        """points_b (N,3) body frame m; pose: predicted body -> world; pose_cov (6,6) [t, theta] (m, rad)."""
-        return self.assign_with_stats(points_b, pose, pose_cov)[0]
+    def gate_cap_for_state(self, state_cov: FloatArray) -> float | None:
+        """Raised gate cap (m) for a state covariance before the prediction (module docstring, "Gate cap"), or
+        None when max_state_gate_m is off (0) or the cap it gives does not exceed max_gate_m."""
+        cfg = self.cfg
+        if not cfg.max_state_gate_m:
+            return None
+        C = np.asarray(state_cov, dtype=float)[0:3, 0:3]
+        if not np.isfinite(C).all():
+            return None
+        sig = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (C + C.T))[-1]), 0.0))
+        cap = min(float(cfg.max_state_gate_m), cfg.gate_k_sigma * sig + cfg.generalisation_allowance_m)
+        if cap <= cfg.max_gate_m + 1e-9:
+            return None
+        return min(float(cfg.max_state_gate_m), math.ceil(cap / _STATE_CAP_STEP_M - 1e-9) * _STATE_CAP_STEP_M)
 
-    def assign_with_stats(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray | None
-                          ) -> tuple[Assignment, AssignmentStats]:
+    def _raised_caps(self) -> list[float]:
+        """Every value gate_cap_for_state can return: the multiples of the step above max_gate_m, up to
+        max_state_gate_m, and max_state_gate_m itself."""
+        cfg = self.cfg
+        if not cfg.max_state_gate_m or cfg.max_state_gate_m <= cfg.max_gate_m + 1e-9:
+            return []
+        top = float(cfg.max_state_gate_m)
+        i = math.floor(cfg.max_gate_m / _STATE_CAP_STEP_M + 1e-9) + 1
+        caps = []
+        while i * _STATE_CAP_STEP_M < top - 1e-9:
+            caps.append(i * _STATE_CAP_STEP_M)
+            i += 1
+        return caps + [top]
+
+    def _raised_assigner(self, cap: float) -> "PlaneAssigner":
+        key = round(float(cap), 6)
+        a = self._raised.get(key)
+        if a is None:
+            cfg = self.cfg.model_copy(update={"max_gate_m": key, "max_state_gate_m": 0.0})
+            a = PlaneAssigner(self.model, self.dtm, cfg, self.noise, self._constraint_facades,
+                              nearest=self.nearest, kernels=self._kernels)
+            self._raised[key] = a
+        return a
+
+    def assign(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray,
+               gate_cap_m: float | None = None) -> Assignment:
+        """points_b (N,3) body frame m; pose: predicted body -> world; pose_cov (6,6) [t, theta] (m, rad);
+        gate_cap_m: a raised gate cap from `gate_cap_for_state` (None: max_gate_m)."""
+        return self.assign_with_stats(points_b, pose, pose_cov, gate_cap_m)[0]
+
+    def assign_with_stats(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray | None,
+                          gate_cap_m: float | None = None) -> tuple[Assignment, AssignmentStats]:
         """assign() plus the counts of every stage (also kept in `last_stats`)."""
+        if gate_cap_m is not None and gate_cap_m > self.cfg.max_gate_m + 1e-9:
+            sub = self._raised_assigner(gate_cap_m)
+            out = sub.assign_with_stats(points_b, pose, pose_cov)
+            self.last_stats = sub.last_stats
+            return out
         cfg, noise = self.cfg, self.noise
         P = np.asarray(points_b, dtype=float).reshape(-1, 3)
         N = P.shape[0]

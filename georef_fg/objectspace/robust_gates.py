@@ -45,6 +45,35 @@ Frames and units as in `objectspace.assignment`: world = local ENU (m), pose cov
    panel in front of the only transverse wall rejected the true walls behind it for seconds (decisions.md #21).
    Stateless: every epoch is decided on its own, the same for every estimator (filters give their
    prediction, the smoother its smoothed pose and marginal at re-assignment).
+3. **Temporal facade test** (`AssignmentConfig.temporal_test`; `leave_facade_out_test`, called by the batch
+   smoother on all epochs' new assignments in its re-assignment rounds). An occluder that hides a whole small
+   wall in one epoch is, in that epoch, the same as the wall seen from a pose that is off along its normal
+   (decisions.md #21). Over time it is not: a wall does not move, so its offset towards the sensor,
+   h_jf = mean(s) * side per sighting (epoch j, facade f), is the same in all its sightings up to the pose
+   error and the point noise, and the model's generalisation error, the same in every sighting, cancels.
+   The smoothed poses cannot show it: where the facade is the only constraint along its normal (a transverse
+   wall at the start, seed 1), the smoothed trajectory bends to follow the occluder (measured: panel 0.29 m in
+   front of UC_E00_wall3 during 0.2-1.4 s, smoothed pose 22 cm off, the panel's sightings at the smoothed pose
+   within 5 cm of the wall's). So each facade's sightings are seen from the trajectory estimated WITHOUT
+   that facade: the graph linearised at the solution minus f's point-group factors of all epochs (negated
+   Hessian factors), one elimination per facade: the leave-facade-out step and marginals; per sighting h at
+   the retracted pose and its variance var from that marginal (the pose Jacobian of the mean residual). Then
+   per facade with >= temporal_min_sightings sightings the wall is located from the BACK, as step 1 does
+   within an epoch (the k-th sighting from the back, k = max(2, ceil(occluder_quantile * n)); the sightings
+   within the allowance of it; their median c_f), so that an occluder seen in most of a facade's sightings
+   does not move the reference, and the robust scale sc_f = max(1.4826 MAD, SCALE_FLOOR_M) of ALL its
+   sightings about their median (the leave-facade-out marginals are over-confident where the remaining
+   information is the tiny along-track components of the street walls, whose generalisation errors are
+   systematic: at the end of seed 20201's drive the trajectory without a transverse wall drifted ~30 cm
+   across its sightings with sigma 2.5 cm; that drift spreads the sightings, an occluder in a minority or a
+   clear majority of them does not); a sighting with
+       h_jf - c_f > max(generalisation_allowance_m, temporal_k * sqrt(sc_f^2 + var_jf))
+   (IN FRONT of the facade's own wall, one-sided as steps 1 and 2: points behind a wall cannot be an occluder)
+   is dropped in that epoch. The floor keeps parts of a generalised facade that lie up to the allowance in
+   front of the rest. Limits: a facade hidden in all its sightings has no wall to compare with (only the
+   consensus of step 2 can see it); the cost is one elimination of the whole graph per facade and round.
+   Needs all epochs: the smoother only (filters decide epoch by epoch). `temporal_facade_mask` is the same
+   test on given poses (no leave-out, no pose variance).
 """
 from __future__ import annotations
 
@@ -56,11 +85,12 @@ from typing import Any
 import numpy as np
 
 from georef_fg.conventions import FloatArray, Pose
-from georef_fg.estimators.base import Assignment
+from georef_fg.estimators.base import Assignment, assign_with_cap
 
 log = logging.getLogger(__name__)
 
-__all__ = ["occluder_mask", "ConsensusAssigner", "ConsensusStats", "facade_consensus", "MAD_TO_SIGMA"]
+__all__ = ["occluder_mask", "ConsensusAssigner", "ConsensusStats", "facade_consensus", "MAD_TO_SIGMA",
+           "temporal_facade_mask", "temporal_facade_test", "TemporalStats"]
 
 MAD_TO_SIGMA = 1.4826
 #: smallest robust scale (m) of the occluder and consensus tests (as assignment.MAD_SCALE_FLOOR_M)
@@ -277,8 +307,9 @@ class ConsensusAssigner:
         self.cfg = cfg
         self.last_consensus = ConsensusStats()
 
-    def assign(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray) -> Assignment:
-        asg = self.inner.assign(points_b, pose, pose_cov)
+    def assign(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray,
+               gate_cap_m: float | None = None) -> Assignment:
+        asg = assign_with_cap(self.inner, points_b, pose, pose_cov, gate_cap_m)
         keep, st = facade_consensus(asg, pose, pose_cov, self.cfg.generalisation_allowance_m,
                                     self.cfg.gate_k_sigma, self.cfg.consensus_points)
         self.last_consensus = st
@@ -288,3 +319,193 @@ class ConsensusAssigner:
         if name == "inner":
             raise AttributeError(name)
         return getattr(self.inner, name)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# 3. temporal facade test (the smoother's re-assignment rounds)
+# --------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TemporalStats:
+    """One temporal test over all epochs: sightings (epoch, facade) tested and dropped, points dropped, and per
+    dropped sighting (epoch index, facade id, its offset towards the sensor above the facade's median, m)."""
+
+    n_sightings: int = 0
+    n_dropped: int = 0
+    n_dropped_points: int = 0
+    dropped: tuple[tuple[int, str, float], ...] = ()
+
+
+def temporal_facade_mask(assignments: Any, poses: Any, k: float, floor_m: float, min_sightings: int,
+                         quantile: float = 0.25, allowance_m: float | None = None
+                         ) -> tuple[list[np.ndarray], TemporalStats]:
+    """(keep per epoch: (n_planes,) bool, stats): `sighting_flags` on the sightings of the model facades seen
+    from the given poses (no pose variance), e.g. the smoothed ones (module docstring, step 3, without leaving
+    the facade out). assignments: one Assignment per epoch; poses: the epochs' Pose; allowance_m (default
+    floor_m) the width of the back cluster. DTM cells and constraint facades are always kept."""
+    allowance_m = floor_m if allowance_m is None else allowance_m
+    keeps = [np.ones(a.n_planes, dtype=bool) for a in assignments]
+    fac_id: dict[str, int] = {}
+    ep_l, pl_l, f_l, h_l, n_l = [], [], [], [], []
+    for j, (asg, pose) in enumerate(zip(assignments, poses)):
+        if asg.n_planes == 0:
+            continue
+        sel, h, _, N, _ = _sightings(asg, pose)
+        ep_l.append(np.full(sel.size, j))
+        pl_l.append(sel)
+        f_l.append(np.array([fac_id.setdefault(asg.plane_ids[p], len(fac_id)) for p in sel], dtype=np.int64))
+        h_l.append(h)
+        n_l.append(N)
+    if not ep_l:
+        return keeps, TemporalStats()
+    ep, pl, fac, h, npts = (np.concatenate(v) for v in (ep_l, pl_l, f_l, h_l, n_l))
+    bad, excess = sighting_flags(fac, h, np.zeros(h.size), len(fac_id), k, floor_m, allowance_m, quantile,
+                                 min_sightings)
+    names = list(fac_id)
+    dropped = []
+    for i in np.flatnonzero(bad):
+        keeps[int(ep[i])][int(pl[i])] = False
+        dropped.append((int(ep[i]), names[int(fac[i])], float(excess[i])))
+    return keeps, TemporalStats(int(h.size), int(bad.sum()), int(npts[bad].sum()), tuple(dropped))
+
+
+def temporal_facade_test(assignments: Any, poses: Any, cfg: Any) -> tuple[list[Assignment], TemporalStats]:
+    """The assignments without the sightings temporal_facade_mask drops (cfg: AssignmentConfig:
+    temporal_k, generalisation_allowance_m as the floor, temporal_min_sightings)."""
+    keeps, st = temporal_facade_mask(assignments, poses, cfg.temporal_k, cfg.generalisation_allowance_m,
+                                     cfg.temporal_min_sightings)
+    return [select_planes(a, kp) for a, kp in zip(assignments, keeps)], st
+
+
+def sighting_flags(fac: np.ndarray, h: FloatArray, var: FloatArray, n_fac: int, k: float, floor_m: float,
+                   allowance_m: float, quantile: float, min_sightings: int) -> tuple[np.ndarray, FloatArray]:
+    """(bad (S,) bool, excess (S,) m) of S sightings: facade index fac (S,), offset towards the sensor h (S,),
+    its variance var (S,) m^2 from the pose. Per facade the wall is located from the back, as the occluder
+    test does within an epoch: the k-th sighting from the back (k = max(2, ceil(quantile * n))), the sightings
+    within allowance_m of it and their median c; the robust scale sc = 1.4826 MAD of all the facade's sightings
+    about their median (>= SCALE_FLOOR_M); a sighting is bad when h - c > max(floor_m, k * sqrt(sc^2 + var))
+    (facades with >= min_sightings sightings)."""
+    S = h.size
+    if S == 0:
+        return np.zeros(0, dtype=bool), np.zeros(0)
+    o = np.lexsort((h, fac))
+    fs, hs = fac[o], h[o]
+    counts = np.bincount(fac, minlength=n_fac)
+    starts = np.cumsum(counts) - counts
+    kth = np.maximum(np.minimum(OCCLUDER_MIN_BACK, counts), np.ceil(quantile * counts).astype(np.int64))
+    qh = np.full(n_fac, np.nan)
+    ok = counts > 0
+    qh[ok] = hs[starts[ok] + kth[ok] - 1]
+    back = h <= qh[fac] + allowance_m
+    gb = np.where(back, fac, n_fac)
+    c = _grouped_median(h, gb, n_fac + 1)[:n_fac]
+    # the scale from ALL sightings about their median: a pose that drifts across the sightings (a trajectory
+    # end without the facade) spreads them, an occluder in a minority (or a clear majority) of them does not
+    med = _grouped_median(h, fac, n_fac)
+    sc = np.maximum(MAD_TO_SIGMA * _grouped_median(np.abs(h - med[fac]), fac, n_fac), SCALE_FLOOR_M)
+    excess = h - c[fac]
+    thr = np.maximum(floor_m, k * np.sqrt(sc[fac] ** 2 + np.maximum(var, 0.0)))
+    bad = (counts[fac] >= min_sightings) & (excess > thr)
+    return bad, excess
+
+
+def _sightings(asg: Assignment, pose: Pose) -> tuple[np.ndarray, FloatArray, FloatArray, np.ndarray, FloatArray]:
+    """Model-facade sightings of one epoch at `pose`: (plane numbers j, h_j = mean signed distance towards the
+    sensor, side_j, point counts, mean d s / d[omega_body, v_body] (Pose3 tangent) rows (n, 6))."""
+    P = asg.n_planes
+    model = np.array([kd == "model" for kd in asg.plane_kind], dtype=bool) if P else np.zeros(0, dtype=bool)
+    pi = np.asarray(asg.plane_index, dtype=np.int64)
+    R = pose.R
+    q = asg.points_b @ R.T
+    s = np.einsum("ij,ij->i", q + pose.t, asg.normals) - asg.offsets
+    N = np.bincount(pi, minlength=P)
+    side = -np.sign(np.bincount(pi, np.sign(np.einsum("ij,ij->i", q, asg.normals)), minlength=P))
+    side[side == 0] = 1.0
+    Nm = np.maximum(N, 1)
+    h = side * np.bincount(pi, s, minlength=P) / Nm
+    # d s / d omega_body = (p_b x u) . omega, d s / d v_body = u . v, u = R^T n
+    u = asg.normals @ R
+    cr = np.cross(asg.points_b, u)
+    J = np.column_stack([cr, u])
+    Jm = np.stack([np.bincount(pi, J[:, c], minlength=P) for c in range(6)], axis=1) / Nm[:, None]
+    sel = np.flatnonzero(model & (N > 0))
+    return sel, h[sel], side[sel], N[sel], Jm[sel]
+
+
+def leave_facade_out_test(problem: Any, values: Any, old: Any, new: Any, kernel: str, robust_k: float,
+                          cfg: Any) -> tuple[list[Assignment], TemporalStats]:
+    """The temporal facade test of the batch smoother (module docstring, step 3), on the NEW assignments of all
+    epochs, with every facade's sightings seen from the trajectory estimated WITHOUT that facade.
+
+    problem: the solved graph (linearize(values) -> gtsam.GaussianFactorGraph; its point factors were made from
+    the assignments `old`), values: its solution (X(k) gtsam.Pose3). Per model facade f with at least
+    cfg.temporal_min_sightings sightings in `new`: the graph linearised at the solution, f's point-group
+    factors of every epoch (from `old`; the same group factor, kernel and threshold as the builder's with a
+    robust kernel, linearised at the solution) subtracted (a negated HessianFactor each: the linear system
+    without f), one elimination: the leave-facade-out step delta and marginals; each sighting's offset towards
+    the sensor h at X(k) retracted by delta_k and its variance from that marginal; then `sighting_flags`
+    (floor cfg.generalisation_allowance_m, k cfg.temporal_k, quantile cfg.occluder_quantile). One elimination
+    of the whole graph per facade."""
+    import gtsam
+
+    from georef_fg.estimators.graph import factors as fac
+    from georef_fg.estimators.graph.builder import pose_of
+    from georef_fg.estimators.graph.keys import X
+
+    K = len(new)
+    stars = [pose_of(values.atPose3(X(k))) for k in range(K)]
+    by_fac: dict[str, list[tuple[int, int]]] = {}
+    for k, a in enumerate(new):
+        sel = _sightings(a, stars[k])[0]
+        for j in sel:
+            by_fac.setdefault(a.plane_ids[j], []).append((k, int(j)))
+    cand = [f for f, sg in by_fac.items() if len(sg) >= cfg.temporal_min_sightings]
+    if not cand:
+        return list(new), TemporalStats()
+    old_rows: dict[str, list[tuple[int, np.ndarray]]] = {f: [] for f in cand}
+    for k, a in enumerate(old):
+        pi = np.asarray(a.plane_index, dtype=np.int64)
+        for j, (pid, kd) in enumerate(zip(a.plane_ids, a.plane_kind)):
+            if kd == "model" and pid in old_rows:
+                rows = np.flatnonzero(pi == j)
+                if rows.size:
+                    old_rows[pid].append((k, rows))
+    lin = problem.linearize(values)
+    names = {f: i for i, f in enumerate(cand)}
+    S_fac, S_h, S_var, S_k, S_j, S_n = [], [], [], [], [], []
+    for f in cand:
+        gf = gtsam.GaussianFactorGraph()
+        gf.push_back(lin)
+        for k, rows in old_rows[f]:
+            a = old[k]
+            lf = fac.point_plane_group_factor(X(k), a.points_b[rows], a.normals[rows], a.offsets[rows],
+                                              a.sigma_m[rows], kernel, robust_k).linearize(values)
+            gf.push_back(gtsam.HessianFactor(lf).negate())
+        try:
+            bt = gf.eliminateMultifrontal()
+            delta = bt.optimize()
+        except RuntimeError:                              # f alone made the system determinate: untestable
+            continue
+        for k, j in by_fac[f]:
+            p3 = values.atPose3(X(k)).retract(np.asarray(delta.at(X(k))))
+            sel, h, _, n, Jm = _sightings(select_planes(new[k], np.arange(new[k].n_planes) == j), pose_of(p3))
+            if sel.size != 1:
+                continue
+            C = np.asarray(bt.marginalCovariance(X(k)))
+            S_fac.append(names[f])
+            S_h.append(h[0])
+            S_var.append(float(Jm[0] @ C @ Jm[0]))
+            S_k.append(k)
+            S_j.append(j)
+            S_n.append(int(n[0]))
+    if not S_h:
+        return list(new), TemporalStats()
+    fa, h, var = np.array(S_fac), np.array(S_h), np.array(S_var)
+    bad, excess = sighting_flags(fa, h, var, len(cand), cfg.temporal_k, cfg.generalisation_allowance_m,
+                                 cfg.generalisation_allowance_m, cfg.occluder_quantile, cfg.temporal_min_sightings)
+    keeps = [np.ones(a.n_planes, dtype=bool) for a in new]
+    dropped = []
+    for i in np.flatnonzero(bad):
+        keeps[S_k[i]][S_j[i]] = False
+        dropped.append((S_k[i], cand[fa[i]], float(excess[i])))
+    out = [select_planes(a, kp) for a, kp in zip(new, keeps)]
+    return out, TemporalStats(int(h.size), int(bad.sum()), int(np.array(S_n)[bad].sum()), tuple(dropped))

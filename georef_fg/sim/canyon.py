@@ -89,7 +89,9 @@ def urban_canyon(cfg: UrbanCanyonWorld, rng: np.random.Generator) -> World:
                 c = s + hl
                 if c + hl > row_end - 2.0:
                     break
-                clash = [st for st, sd in trees_at if sd == side and abs(c - st) < hl + 1.5]
+                # (the 1e-9: after s = tree + 1.5 the next car's centre is exactly hl + 1.5 from that tree, and
+                # rounding must not make it clash again -- an endless loop on the long canyon)
+                clash = [st for st, sd in trees_at if sd == side and abs(c - st) < hl + 1.5 - 1e-9]
                 if clash:
                     s = max(clash) + 1.5
                     continue

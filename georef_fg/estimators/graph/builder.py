@@ -15,6 +15,8 @@ from __future__ import annotations
 import logging
 import re
 import sys
+from array import array
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -61,7 +63,8 @@ def fit_plane(points_w: FloatArray, model_normal: FloatArray) -> Plane:
 
 @dataclass(slots=True)
 class EpochRecord:
-    """What the estimators keep per epoch (besides the graph): for outputs and re-assignment."""
+    """What the estimators keep per epoch (besides the graph): for outputs and re-assignment. The incremental
+    loops keep them in an :class:`EpochRecords` (compact columns), which gives them back as EpochRecords."""
 
     time_s: float
     n_points: int
@@ -83,6 +86,7 @@ class GraphBuilder:
         self._F: dict[float, FloatArray] = {}
         self.Q = self.process_noise(self.dt)
         self.P0 = fac.initial_covariance(cfg.initial)
+        self._state_gate_off = not cfg.assignment.max_state_gate_m
         self.kernel = cfg.graph.robust_kernel
         self.k = cfg.graph.robust_k
         self.use_pose = cfg.use_pose_information
@@ -152,6 +156,18 @@ class GraphBuilder:
         T[0:6, 0:6] = J
         Pp = T @ np.asarray(cov12_tangent, dtype=float) @ T.T + self.process_noise(dt)
         return pose_p, vel_p, 0.5 * (Pp + Pp.T)
+
+    def state_position_cov(self, pose_matrix: FloatArray | None, cov12_tangent: FloatArray | None
+                           ) -> FloatArray | None:
+        """World position covariance (3,3) m^2 of the state before the prediction (the previous epoch's
+        marginal; Sigma_xx,0 at the first epoch, pose_matrix None), for the assignment's raised gate cap
+        (objectspace.assignment, "Gate cap"); None when that feature is off."""
+        if self._state_gate_off:
+            return None
+        if pose_matrix is None or cov12_tangent is None:
+            return self.P0[0:3, 0:3].copy()
+        J = _fk.pose_euler_jacobian(np.asarray(pose_matrix, dtype=float))[2]
+        return (J @ np.asarray(cov12_tangent, dtype=float)[0:6, 0:6] @ J.T)[0:3, 0:3]
 
     # -- measurements -------------------------------------------------------------------------------------------
     def is_constraint(self, plane_id: str, kind: str) -> bool:
@@ -240,23 +256,35 @@ def pose_and_cov(pose: gtsam.Pose3, cov_tangent: FloatArray | None) -> tuple[Flo
     return t, th, 0.5 * (C + C.T)
 
 
-def make_result(name: str, records: list[EpochRecord], t: list, th: list, cov: list, iterations: list,
+def make_result(name: str, records: Sequence[EpochRecord], t, th, cov, iterations: Sequence[int],
                 runtime_s: float, complete: bool, diagnostics: dict) -> EstimationResult:
+    """The EstimationResult of the first K = len(t) epochs: t, th (K,3) and cov (K,6,6) as arrays or per-epoch
+    lists; records an EpochRecords (its columns, no per-epoch objects) or a list of EpochRecord. The plane-id
+    sets become a :class:`PlaneIdSets` (int codes, not one frozenset per epoch)."""
     K = len(t)
-    recs = records[:K]
+    if isinstance(records, EpochRecords):
+        cols = records.columns(K)
+        times, n_points, n_planes = cols["time_s"], cols["n_points"], cols["n_planes"]
+        plane_ids = records.plane_id_sets(K)
+    else:
+        recs = records[:K]
+        times = np.array([r.time_s for r in recs], dtype=float)
+        n_points = np.array([r.n_points for r in recs], dtype=int)
+        n_planes = np.array([r.n_planes for r in recs], dtype=int)
+        plane_ids = PlaneIdSets.from_sets(r.plane_ids for r in recs)
     return EstimationResult(
         name=name,
-        times_s=np.array([r.time_s for r in recs], dtype=float),
+        times_s=np.asarray(times, dtype=float).reshape(K),
         positions=np.array(t, dtype=float).reshape(K, 3),
         euler_rad=np.array(th, dtype=float).reshape(K, 3),
         covariances=np.array(cov, dtype=float).reshape(K, 6, 6),
-        n_points=np.array([r.n_points for r in recs], dtype=int),
-        n_planes=np.array([r.n_planes for r in recs], dtype=int),
+        n_points=np.asarray(n_points, dtype=int).reshape(K),
+        n_planes=np.asarray(n_planes, dtype=int).reshape(K),
         iterations=np.array(iterations[:K], dtype=int),
         runtime_s=float(runtime_s),
         complete=complete,
         diagnostics=diagnostics,
-        assigned_plane_ids=tuple(r.plane_ids for r in recs),
+        assigned_plane_ids=plane_ids,
     )
 
 
@@ -337,6 +365,280 @@ def canonical_plane_ids(ids) -> frozenset[str]:
 def record_of(epoch: Epoch, asg: Assignment) -> EpochRecord:
     return EpochRecord(float(epoch.time_s), asg.n_points, asg.n_planes, canonical_plane_ids(asg.plane_ids),
                        int(asg.n_rejected))
+
+
+# -- compact per-epoch outputs --------------------------------------------------------------------------------------
+# The incremental loops (iSAM2 filter, fixed-lag smoother) keep per epoch a record (time, counts, plane ids) and
+# one or two estimates (t, theta, 6x6 covariance). As Python objects that is ~3.9 KB per epoch on the canyon
+# (a frozenset of ~50 plane ids, ~2 KB, is rarely shared: the DTM cells change every epoch; six small numpy
+# arrays and their tuples), the fixed-lag smoother's whole memory growth on the 24 820-epoch canyon. Stored as
+# below: 8 float64 + 4 int64 per record and estimate row plus 4 bytes per assigned plane id (~0.6 KB per epoch).
+
+#: rows per chunk of the per-epoch stores: memory grows chunk by chunk with the epochs done (no reallocation
+#: copies; a chunk is calloc'ed, so its pages become resident only as rows are written)
+OUTPUT_CHUNK_EPOCHS = 1024
+
+
+class _Chunked:
+    """Rows of fixed-shape numpy columns, allocated OUTPUT_CHUNK_EPOCHS rows at a time; rows are 0..len-1."""
+
+    def __init__(self, spec: dict[str, tuple[tuple[int, ...], str]], chunk: int | None = None) -> None:
+        chunk = OUTPUT_CHUNK_EPOCHS if chunk is None else chunk
+        if int(chunk) < 1:
+            raise ValueError("chunk must be >= 1")
+        self._spec = spec
+        self._chunk = int(chunk)
+        self._chunks: list[dict[str, np.ndarray] | None] = []
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _row(self, k: int, create: bool = False) -> tuple[dict[str, np.ndarray], int]:
+        if k < 0:
+            raise IndexError(f"row {k} < 0")
+        c, i = divmod(k, self._chunk)
+        if c >= len(self._chunks):
+            if not create:
+                raise IndexError(f"row {k} not written (rows 0..{self._n - 1})")
+            while len(self._chunks) <= c:
+                self._chunks.append({name: np.zeros((self._chunk, *shape), dtype=dt)
+                                     for name, (shape, dt) in self._spec.items()})
+        ch = self._chunks[c]
+        if ch is None:
+            raise IndexError(f"row {k} was released (release_below)")
+        return ch, i
+
+    def _index(self, k) -> int:
+        k = int(k)
+        if k < 0:
+            k += self._n
+        if not 0 <= k < self._n:
+            raise IndexError(f"index {k} out of range (0..{self._n - 1})")
+        return k
+
+    def columns(self, n: int | None = None) -> dict[str, np.ndarray]:
+        """Each column's first n rows (default all) as one contiguous array (a copy)."""
+        n = self._n if n is None else min(int(n), self._n)
+        out = {}
+        for name, (shape, dt) in self._spec.items():
+            a = np.empty((n, *shape), dtype=dt)
+            for c in range(-(-n // self._chunk)):
+                lo, hi = c * self._chunk, min((c + 1) * self._chunk, n)
+                ch = self._chunks[c]
+                if ch is None:
+                    raise IndexError(f"rows {lo}..{hi - 1} were released (release_below)")
+                a[lo:hi] = ch[name][:hi - lo]
+            out[name] = a
+        return out
+
+    def release_below(self, k: int) -> None:
+        """Free the chunks whose rows are all < k; reading them afterwards raises IndexError."""
+        for c in range(min(int(k) // self._chunk, len(self._chunks))):
+            self._chunks[c] = None
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the rows held (written and not released); the chunks are calloc'ed, so the rest of the last
+        chunk is not resident until written (allocated_nbytes counts it)."""
+        row = sum(np.dtype(dt).itemsize * int(np.prod(shape)) for shape, dt in self._spec.values())
+        held = sum(max(0, min(self._chunk, self._n - c * self._chunk))
+                   for c, ch in enumerate(self._chunks) if ch is not None)
+        return held * row
+
+    @property
+    def allocated_nbytes(self) -> int:
+        return sum(a.nbytes for ch in self._chunks if ch is not None for a in ch.values())
+
+
+class PoseEstimates(_Chunked):
+    """Per-epoch estimates (t (3,), theta (3,), 6x6 covariance [t, theta]), the loops' `filtered` (a list:
+    append, iteration in epoch order) and `leaving` (a dict by epoch: [k] = ..., k in, setdefault) outputs,
+    stored as chunked float64 columns. [k] returns copies (t, theta, cov); a row never set raises KeyError."""
+
+    def __init__(self, chunk: int | None = None) -> None:
+        super().__init__({"t": ((3,), "f8"), "theta": ((3,), "f8"), "cov": ((6, 6), "f8"), "set": ((), "?")},
+                         chunk)
+
+    def __setitem__(self, k: int, value) -> None:
+        t, th, C = value
+        k = int(k)
+        ch, i = self._row(k, create=True)
+        ch["t"][i], ch["theta"][i], ch["cov"][i], ch["set"][i] = t, th, C, True
+        self._n = max(self._n, k + 1)
+
+    def append(self, value) -> None:
+        self[self._n] = value
+
+    def __contains__(self, k) -> bool:
+        try:
+            ch, i = self._row(int(k))
+        except (IndexError, TypeError, ValueError):
+            return False
+        return bool(ch["set"][i])
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[j] for j in range(*k.indices(self._n))]
+        ch, i = self._row(self._index(k))
+        if not ch["set"][i]:
+            raise KeyError(int(k))
+        return ch["t"][i].copy(), ch["theta"][i].copy(), ch["cov"][i].copy()
+
+    def setdefault(self, k: int, value):
+        if k not in self:
+            self[k] = value
+        return self[k]
+
+    def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        for k in range(self._n):
+            yield self[k]
+
+    def missing(self, n: int | None = None) -> np.ndarray:
+        """Indices < n (default len) of rows never set (released rows count as set)."""
+        n = self._n if n is None else int(n)
+        out = []
+        for k in range(n):
+            c, i = divmod(k, self._chunk)
+            if c >= len(self._chunks) or (self._chunks[c] is not None and not self._chunks[c]["set"][i]):
+                out.append(k)
+        return np.array(out, dtype=int)
+
+    def arrays(self, n: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t (n,3), theta (n,3), cov (n,6,6)) of the first n rows (default all); every row must be set."""
+        n = self._n if n is None else int(n)
+        if n > self._n or not (cols := self.columns(n))["set"].all():
+            raise KeyError(f"estimates missing for epochs {self.missing(n)[:10].tolist()}")
+        return cols["t"], cols["theta"], cols["cov"]
+
+
+class EpochRecords(_Chunked):
+    """The run's EpochRecords (a list: append, len, [k] -> EpochRecord, iteration, slices as lists), stored as
+    chunked columns; plane ids as int32 codes into the run's vocabulary (each distinct id once)."""
+
+    def __init__(self, chunk: int | None = None) -> None:
+        super().__init__({"time_s": ((), "f8"), "n_points": ((), "i8"), "n_planes": ((), "i8"),
+                          "n_rejected": ((), "i8"), "ids_end": ((), "i8")}, chunk)
+        self._vocab: list[str] = []
+        self._code: dict[str, int] = {}
+        self._codes = array("i")
+
+    def _code_of(self, pid: str) -> int:
+        c = self._code.get(pid)
+        if c is None:
+            c = self._code[pid] = len(self._vocab)
+            self._vocab.append(sys.intern(pid))
+        return c
+
+    def append(self, rec: EpochRecord) -> None:
+        self._codes.extend(sorted(map(self._code_of, rec.plane_ids)))
+        ch, i = self._row(self._n, create=True)
+        ch["time_s"][i], ch["n_points"][i], ch["n_planes"][i] = rec.time_s, rec.n_points, rec.n_planes
+        ch["n_rejected"][i], ch["ids_end"][i] = rec.n_rejected, len(self._codes)
+        self._n += 1
+
+    def _ids_end(self, k: int) -> int:
+        if k < 0:
+            return 0
+        ch, i = self._row(k)
+        return int(ch["ids_end"][i])
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[j] for j in range(*k.indices(self._n))]
+        k = self._index(k)
+        ch, i = self._row(k)
+        v = self._vocab
+        ids = frozenset([v[c] for c in self._codes[self._ids_end(k - 1):int(ch["ids_end"][i])]])
+        return EpochRecord(float(ch["time_s"][i]), int(ch["n_points"][i]), int(ch["n_planes"][i]), ids,
+                           int(ch["n_rejected"][i]))
+
+    def __iter__(self) -> Iterator[EpochRecord]:
+        for k in range(self._n):
+            yield self[k]
+
+    def column(self, name: str, n: int | None = None) -> np.ndarray:
+        """One column (time_s, n_points, n_planes, n_rejected) of the first n records (default all)."""
+        return self.columns(n)[name]
+
+    def plane_id_sets(self, n: int | None = None) -> "PlaneIdSets":
+        """The first n records' plane-id sets (default all), a PlaneIdSets (its own copy of the codes)."""
+        n = self._n if n is None else min(int(n), self._n)
+        ends = self.columns(n)["ids_end"]
+        end = int(ends[-1]) if n else 0
+        return PlaneIdSets(tuple(self._vocab), np.array(self._codes[:end], dtype=np.int32), ends)
+
+    @property
+    def nbytes(self) -> int:
+        return (super().nbytes + self._codes.itemsize * len(self._codes)
+                + sum(sys.getsizeof(x) for x in self._vocab) + sys.getsizeof(self._code))
+
+
+class PlaneIdSets(Sequence):
+    """Per-epoch sets of assigned plane ids (EstimationResult.assigned_plane_ids), compact: int32 codes into a
+    vocabulary of the distinct ids, epoch k's codes ending at ends[k]. Reads like the tuple of frozensets it
+    stands for: len, [k] -> frozenset[str], iteration, == with any sequence of sets, pickling; union() gives all
+    ids without making the per-epoch sets."""
+
+    def __init__(self, vocab: Sequence[str], codes: np.ndarray, ends: np.ndarray) -> None:
+        self._vocab = tuple(vocab)
+        self._codes = np.asarray(codes, dtype=np.int32).reshape(-1)
+        self._ends = np.asarray(ends, dtype=np.int64).reshape(-1)
+        if self._ends.size and (int(self._ends[-1]) != self._codes.size or np.any(np.diff(self._ends) < 0)
+                                or self._ends[0] < 0):
+            raise ValueError("PlaneIdSets: ends must be non-decreasing and end at len(codes)")
+
+    @classmethod
+    def from_sets(cls, sets: Iterable[Iterable[str]]) -> "PlaneIdSets":
+        code: dict[str, int] = {}
+        codes: list[int] = []
+        ends: list[int] = []
+        for s in sets:
+            codes.extend(sorted(code.setdefault(sys.intern(p), len(code)) for p in s))
+            ends.append(len(codes))
+        return cls(tuple(code), np.array(codes, dtype=np.int32), np.array(ends, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return int(self._ends.size)
+
+    def _set(self, k: int) -> frozenset[str]:
+        lo = int(self._ends[k - 1]) if k else 0
+        v = self._vocab
+        return frozenset([v[c] for c in self._codes[lo:int(self._ends[k])].tolist()])
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return PlaneIdSets.from_sets(self._set(j) for j in range(*k.indices(len(self))))
+        k = int(k)
+        if k < 0:
+            k += len(self)
+        if not 0 <= k < len(self):
+            raise IndexError(f"index {k} out of range (0..{len(self) - 1})")
+        return self._set(k)
+
+    def __iter__(self) -> Iterator[frozenset[str]]:
+        v, codes, lo = self._vocab, self._codes.tolist(), 0
+        for hi in self._ends.tolist():
+            yield frozenset([v[c] for c in codes[lo:hi]])
+            lo = hi
+
+    def union(self) -> frozenset[str]:
+        """Every id assigned in some epoch."""
+        return frozenset(self._vocab[c] for c in np.unique(self._codes).tolist())
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, Sequence) or isinstance(other, (str, bytes)):
+            return NotImplemented
+        return len(self) == len(other) and all(a == b for a, b in zip(self, other))
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"PlaneIdSets({len(self)} epochs, {len(self._vocab)} distinct ids)"
+
+    @property
+    def nbytes(self) -> int:
+        return self._codes.nbytes + self._ends.nbytes + sum(sys.getsizeof(x) for x in self._vocab)
 
 
 def pose_of(p: gtsam.Pose3) -> Pose:

@@ -23,7 +23,7 @@ import numpy as np
 
 from georef_fg.conventions import Pose
 from georef_fg.errors import EstimationError
-from georef_fg.estimators.base import Epoch, EstimationContext, ProgressCallback
+from georef_fg.estimators.base import Epoch, EstimationContext, ProgressCallback, assign_with_cap, state_gate_cap
 from georef_fg.estimators.graph import filter_kernels as _k
 from georef_fg.estimators.graph.builder import (TRANSLATION_RELINEARIZE_FACTOR, GraphBuilder, record_of)
 from georef_fg.estimators.graph.factor_kernels import PIVOT_TOLERANCE, pose_euler_jacobian
@@ -225,7 +225,8 @@ def run_window(epochs: Sequence[Epoch], ctx: EstimationContext, name: str,
                 vp = vel.copy()
                 p = 12
             stage = "assignment"
-            asg = assigner.assign(ep.points_b, Pose(Mp[0:3, 3].copy(), th_p), P_pred[0:6, 0:6])
+            cap = state_gate_cap(assigner, b.state_position_cov(None if k == 0 else est, None if k == 0 else C))
+            asg = assign_with_cap(assigner, ep.points_b, Pose(Mp[0:3, 3].copy(), th_p), P_pred[0:6, 0:6], cap)
             kinds = asg.plane_kind
             if "constraint" in kinds:
                 raise EstimationError("the fused iSAM2 window loop got a constraint facade (graph.fast_window"

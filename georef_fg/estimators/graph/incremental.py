@@ -43,8 +43,10 @@ import gtsam
 import numpy as np
 
 from georef_fg.errors import EstimationError
-from georef_fg.estimators.base import Assignment, Epoch, EstimationContext, ProgressCallback
-from georef_fg.estimators.graph.builder import (TRANSLATION_RELINEARIZE_FACTOR, EpochRecord, GraphBuilder,
+from georef_fg.estimators.base import (Assignment, Epoch, EstimationContext, ProgressCallback, assign_with_cap,
+                                       state_gate_cap)
+from georef_fg.estimators.graph.builder import (TRANSLATION_RELINEARIZE_FACTOR, EpochRecords, GraphBuilder,
+                                                PoseEstimates,
                                                 describe_gtsam_error, isam2_params, needs_relinearization,
                                                 pose_and_cov, pose_of, record_of, state_change)
 from georef_fg.estimators.graph.factor_kernels import schur_solve
@@ -411,11 +413,11 @@ _Backend = WindowFilter | FullISAM2 | LagSmoother | IFLSBackend
 class IncrementalRun:
     """Outputs of the loop; per-epoch lists of length K (epochs done)."""
 
-    records: list[EpochRecord] = field(default_factory=list)
+    records: EpochRecords = field(default_factory=EpochRecords)   # compact (builder.EpochRecords), list-like
     assignments: list[Assignment] = field(default_factory=list)
-    filtered: list[tuple] = field(default_factory=list)      # (t, theta, cov) newest after its update
+    filtered: PoseEstimates = field(default_factory=PoseEstimates)   # (t, theta, cov) newest after its update
     iterations: list[int] = field(default_factory=list)
-    leaving: dict[int, tuple] = field(default_factory=dict)  # k -> (t, theta, cov) when leaving the lag window
+    leaving: PoseEstimates = field(default_factory=PoseEstimates)    # k -> (t, theta, cov) leaving the window
     error: EstimationError | None = None
     runtime_s: float = 0.0
     backend: _Backend | None = None
@@ -485,7 +487,9 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
                 g = gtsam.NonlinearFactorGraph()
                 g.add(b.motion_factor(k, dt))
             stage = "assignment"
-            asg = ctx.assigner.assign(ep.points_b, pose_of(pose_p), P_pred[0:6, 0:6])
+            cap = state_gate_cap(ctx.assigner, b.state_position_cov(
+                None if k == 0 else pose_prev.matrix(), None if k == 0 else cov12))
+            asg = assign_with_cap(ctx.assigner, ep.points_b, pose_of(pose_p), P_pred[0:6, 0:6], cap)
             ge, new_planes = b.epoch_factors(k, ep, asg, pose_p)
             g.push_back(ge)
             vals = gtsam.Values()
@@ -497,10 +501,12 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
             if lag_s is not None:
                 stage = "marginalisation"
                 while window and window[0][1] < tk - lag_s:      # these leave the window in this update
-                    j, _ = window.popleft()
+                    j, _, _ = window.popleft()
                     if record_leaving:
                         out.leaving[j] = pose_and_cov(be.pose(X(j)), be.marginal(X(j)))
                         dw.evaluate(j, be.pose(X(j)), planes)
+                if record_leaving:      # the filtered estimates of epochs that left are no longer needed
+                    out.filtered.release_below(window[0][0] if window else k)
                 stamps = {X(k): tk, V(k): tk}
                 for kp in b.plane_keys_in_graph():                  # plane states stay for the whole run,
                     stamps[kp] = tk                                 # as in the IEKF (also while unobserved)
@@ -522,7 +528,7 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
                                         source=name, epoch=ep.index, variable=var)
             log.warning("%s", out.error)
             break
-        window.append((k, tk))
+        window.append((k, tk, ep.index))
         t_prev = tk
         if keep_factors:
             out.graph.push_back(g)
@@ -538,9 +544,16 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
         if progress is not None:
             progress(1)
     if lag_s is not None and record_leaving and out.error is None:
-        for j, _ in window:                                       # the final window's estimates
-            out.leaving[j] = pose_and_cov(be.pose(X(j)), be.marginal(X(j)))
-            dw.evaluate(j, be.pose(X(j)), planes)
+        for j, _, index in window:                                # the final window's estimates
+            try:
+                out.leaving[j] = pose_and_cov(be.pose(X(j)), be.marginal(X(j)))
+                dw.evaluate(j, be.pose(X(j)), planes)
+            except (RuntimeError, IndexError) as exc:   # as in the loop: the epochs left keep their filtered value
+                var = describe_gtsam_error(exc) or key_name(X(j))
+                out.error = EstimationError(f"final-window output failed at epoch {index} (variable {var}): "
+                                            f"{str(exc).strip()}", source=name, epoch=index, variable=var)
+                log.warning("%s", out.error)
+                break
     out.downweighted = dw.result(len(out.records))
     out.runtime_s = time.perf_counter() - t_start
     return out
