@@ -550,7 +550,7 @@ class RecordingAssigner:
         n = 0
         for k in np.flatnonzero(inp["called"][:upto]):
             cov = inp["cov"][k]
-            cap = inp["gate_cap"][k] if "gate_cap" in inp else np.nan
+            cap = inp["gate_cap"][k]
             a = assign_with_cap(self.inner, self._epochs[k].points_b,
                                 Pose(inp["t"][k].copy(), inp["theta"][k].copy()),
                                 None if np.isnan(cov).all() else cov.copy(), None if np.isnan(cap) else float(cap))

@@ -157,16 +157,18 @@ class GraphBuilder:
         Pp = T @ np.asarray(cov12_tangent, dtype=float) @ T.T + self.process_noise(dt)
         return pose_p, vel_p, 0.5 * (Pp + Pp.T)
 
-    def state_position_cov(self, pose_matrix: FloatArray | None, cov12_tangent: FloatArray | None
+    def state_position_cov(self, pose: "gtsam.Pose3 | FloatArray | None", cov12_tangent: FloatArray | None
                            ) -> FloatArray | None:
         """World position covariance (3,3) m^2 of the state before the prediction (the previous epoch's
-        marginal; Sigma_xx,0 at the first epoch, pose_matrix None), for the assignment's raised gate cap
-        (objectspace.assignment, "Gate cap"); None when that feature is off."""
+        marginal; Sigma_xx,0 at the first epoch, pose None), for the assignment's raised gate cap
+        (objectspace.assignment, "Gate cap"); None when that feature is off. pose: gtsam.Pose3 or its (4,4)
+        matrix (converted only when the feature is on)."""
         if self._state_gate_off:
             return None
-        if pose_matrix is None or cov12_tangent is None:
+        if pose is None or cov12_tangent is None:
             return self.P0[0:3, 0:3].copy()
-        J = _fk.pose_euler_jacobian(np.asarray(pose_matrix, dtype=float))[2]
+        M = pose.matrix() if hasattr(pose, "matrix") else pose
+        J = _fk.pose_euler_jacobian(np.asarray(M, dtype=float))[2]
         return (J @ np.asarray(cov12_tangent, dtype=float)[0:6, 0:6] @ J.T)[0:3, 0:3]
 
     # -- measurements -------------------------------------------------------------------------------------------

@@ -225,7 +225,7 @@ def run_window(epochs: Sequence[Epoch], ctx: EstimationContext, name: str,
                 vp = vel.copy()
                 p = 12
             stage = "assignment"
-            cap = state_gate_cap(assigner, b.state_position_cov(None if k == 0 else est, None if k == 0 else C))
+            cap = state_gate_cap(assigner, b.state_position_cov(est, C))   # C is None at k = 0: Sigma_xx,0
             asg = assign_with_cap(assigner, ep.points_b, Pose(Mp[0:3, 3].copy(), th_p), P_pred[0:6, 0:6], cap)
             kinds = asg.plane_kind
             if "constraint" in kinds:

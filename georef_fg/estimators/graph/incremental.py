@@ -487,8 +487,7 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
                 g = gtsam.NonlinearFactorGraph()
                 g.add(b.motion_factor(k, dt))
             stage = "assignment"
-            cap = state_gate_cap(ctx.assigner, b.state_position_cov(
-                None if k == 0 else pose_prev.matrix(), None if k == 0 else cov12))
+            cap = state_gate_cap(ctx.assigner, b.state_position_cov(pose_prev, cov12))
             asg = assign_with_cap(ctx.assigner, ep.points_b, pose_of(pose_p), P_pred[0:6, 0:6], cap)
             ge, new_planes = b.epoch_factors(k, ep, asg, pose_p)
             g.push_back(ge)
