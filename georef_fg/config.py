@@ -71,6 +71,13 @@ class AssignmentConfig(_Frozen):
     # a point that passes gate and buffered polygon of two facades (e.g. parallel transverse walls closer than
     # the gate of an uncertain prediction) is assigned to neither
     reject_ambiguous: bool = True
+    # line-of-sight test (objectspace/visibility.py; decision #27): a point whose ray from the scanner meets a
+    # model surface (not on the point's own plane) more than line_of_sight_margin_m before the point is hidden
+    # by the model (a room behind a window, a loggia) and is not assigned; only hits at least
+    # line_of_sight_buffer_m inside the hit surface's polygon count (its generalised edges do not hide)
+    line_of_sight_test: bool = True
+    line_of_sight_margin_m: float = Field(0.3, gt=0)
+    line_of_sight_buffer_m: float = Field(0.3, ge=0)
     use_roofs: bool = False
     use_dtm: bool = True
     dtm_gate_m: float = Field(0.5, gt=0)

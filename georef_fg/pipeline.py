@@ -271,12 +271,20 @@ def prepare_epochs(dataset: Any, cfg: EstimationConfig, epochs: int | None = Non
 
 
 # ------------------------------------------------------------------------------------------- components
+def scanner_origin_b(dataset: Any) -> np.ndarray:
+    """(3,) body frame m: the mean lever arm of the dataset's scanners (zeros without scanners), the ray origin
+    of the assignment's line-of-sight test (objectspace/visibility.py)."""
+    arms = [np.asarray(s.t_bs, float).reshape(3) for s in (getattr(dataset, "scanners", None) or [])]
+    return np.mean(arms, axis=0) if arms else np.zeros(3)
+
+
 def get_assigner(dataset: Any, cfg: EstimationConfig) -> Assigner:
     """The points -> planes assigner on the dataset's building model and DTM."""
     import georef_fg._o3d  # noqa: F401 - load open3d here, not inside the first timed estimator epoch
     from georef_fg.objectspace.assignment import PlaneAssigner
 
-    asg = PlaneAssigner(dataset.model, dataset.dtm, cfg.assignment, cfg.measurement, cfg.constraints.facades)
+    asg = PlaneAssigner(dataset.model, dataset.dtm, cfg.assignment, cfg.measurement, cfg.constraints.facades,
+                        ray_origin_b=scanner_origin_b(dataset))
     if cfg.assignment.facade_consensus:      # opt-in robust gate (issue 8, objectspace/robust_gates.py)
         from georef_fg.objectspace.robust_gates import ConsensusAssigner
 

@@ -71,6 +71,9 @@ def to_body(pose, pw):
 
 
 def assigner(model, dtm=None, noise=None, **cfg):
+    """The assigner of these tests. Their points lie on all faces of the box, most of them hidden from the one
+    pose outside it, so the line-of-sight test (step 7, tests/test_visibility.py) is off unless asked for."""
+    cfg.setdefault("line_of_sight_test", False)
     return PlaneAssigner(model, dtm, AssignmentConfig(**cfg), noise or MeasurementNoise(
         sigma_ls_model_m=0.02, sigma_ls_dtm_m=0.05))
 
@@ -250,7 +253,7 @@ def test_rigid_motion_of_scene_and_pose_leaves_assignment_unchanged(model, rng):
     cov[0, 5] = cov[5, 0] = 0.3 * np.sqrt(cov[0, 0] * cov[5, 5])
     pb = to_body(pose, pw)
     noise = MeasurementNoise(sigma_ls_model_m=0.05)
-    cfg = AssignmentConfig(use_roofs=True)
+    cfg = AssignmentConfig(use_roofs=True, line_of_sight_test=False)   # points on every face: most hidden
     ref = PlaneAssigner(model, None, cfg, noise).assign(pb, pose, cov)
 
     RT = euler_to_matrix([0.4, -0.3, 2.1])
@@ -325,7 +328,8 @@ def test_roofs_only_when_configured(model, rng):
 def test_constraint_facades_kind_and_unknown_id(model, rng):
     pw = np.vstack([wall_points(model, f, 60, rng, noise=0.01) for f in ("b_w0", "b_w3")])
     pb = to_body(POSE, pw)
-    a = PlaneAssigner(model, None, AssignmentConfig(), MeasurementNoise(), constraint_facades=("b_w3",))
+    a = PlaneAssigner(model, None, AssignmentConfig(line_of_sight_test=False), MeasurementNoise(),
+                      constraint_facades=("b_w3",))   # b_w3 faces away from the pose
     asg = a.assign(pb, POSE, SMALL_COV)
     kinds = dict(zip(asg.plane_ids, asg.plane_kind))
     assert kinds == {"b_w0": "model", "b_w3": "constraint"}

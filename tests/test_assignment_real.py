@@ -52,7 +52,8 @@ def test_points_inside_real_walls_get_their_wall(data_dir):
     pose = Pose(centre + [3.0, -2.0, 1.5], np.array([0.01, -0.02, 1.1]))
     pb = (pw - pose.t) @ pose.R
     cov = np.diag([0.02**2] * 3 + [np.radians(0.02) ** 2] * 3)
-    a = PlaneAssigner(model, None, AssignmentConfig(), MeasurementNoise(sigma_ls_model_m=0.02))
+    # points on every wall of the tile around one pose: most are hidden from it (line of sight: test_visibility)
+    a = PlaneAssigner(model, None, AssignmentConfig(line_of_sight_test=False), MeasurementNoise(sigma_ls_model_m=0.02))
     asg = a.assign(pb, pose, cov)
     lut = {tuple(p): k for k, p in enumerate(pb)}
     got = np.full(len(pb), "", dtype=object)

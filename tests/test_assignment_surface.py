@@ -20,6 +20,9 @@ from georef_fg.objectspace.building import build_model
 from test_assignment import POSE0, SMALL_COV, X1, box_facades, to_body
 
 CANYON = MeasurementNoise(sigma_ls_model_m=0.20, sigma_ls_dtm_m=0.30)
+# the profiles here lie on walls that face away from POSE0 (south of the box): the line-of-sight test (step 7,
+# tests/test_visibility.py) would drop them all, so it is off in these tests of the surface and ambiguity steps
+LOS_OFF = {"line_of_sight_test": False}
 U = np.array([[0.0, 1.0, 0.0]])    # in-plane basis of a wall with normal +x
 V = np.array([[0.0, 0.0, 1.0]])
 
@@ -89,13 +92,13 @@ def test_assigner_drops_slab_line_keeps_wall():
     model = build_model(box_facades())
     slab, wall = _slab_and_wall_points()
     pb = to_body(POSE0, np.vstack([slab, wall]))
-    old = PlaneAssigner(model, None, AssignmentConfig(max_surface_angle_deg=90.0), CANYON)
+    old = PlaneAssigner(model, None, AssignmentConfig(max_surface_angle_deg=90.0, **LOS_OFF), CANYON)
     a_old = old.assign(pb, POSE0, SMALL_COV)
     assert set(a_old.plane_ids) == {"b_w1", "b_w2"}       # without the test the slab line is assigned
     m = a_old.plane_index == a_old.plane_ids.index("b_w1")
     r = np.einsum("ij,ij->i", POSE0.transform(a_old.points_b[m]), a_old.normals[m]) - a_old.offsets[m]
     assert r.mean() == pytest.approx(0.35, abs=1e-6)      # the bias it would put into the estimate
-    new = PlaneAssigner(model, None, AssignmentConfig(), CANYON)
+    new = PlaneAssigner(model, None, AssignmentConfig(**LOS_OFF), CANYON)
     a_new = new.assign(pb, POSE0, SMALL_COV)
     assert a_new.plane_ids == ("b_w2",) and a_new.n_points == len(wall)
     assert new.last_stats.n_surface_rejected == len(slab)
@@ -109,7 +112,7 @@ def test_assigner_surface_test_tolerates_attitude_uncertainty():
     pb = to_body(truth, wall)
     pred = Pose(truth.t, truth.theta + np.radians([0.0, 0.0, 1.0]))
     cov = np.diag([0.02**2] * 3 + [np.radians(0.5) ** 2] * 3)
-    a = PlaneAssigner(model, None, AssignmentConfig(), CANYON)
+    a = PlaneAssigner(model, None, AssignmentConfig(**LOS_OFF), CANYON)
     asg = a.assign(pb, pred, cov)
     assert asg.plane_ids == ("b_w2",) and asg.n_points == len(wall)
 
@@ -136,11 +139,11 @@ def test_ambiguous_between_facing_walls_depends_on_pose_sigma():
     pred = Pose(truth.t + np.array([0.9, 0.0, 0.0]), truth.theta)   # 0.9 m off towards c: 0.25 m from c_w3
     wide = np.diag([0.44**2] * 3 + [np.radians(0.2) ** 2] * 3)
     # pose sigma 0.44 m: both walls are within k sigma_pose + allowance (>= 1 m cap): neither is trusted
-    a = PlaneAssigner(model, None, AssignmentConfig(), CANYON)
+    a = PlaneAssigner(model, None, AssignmentConfig(**LOS_OFF), CANYON)
     asg = a.assign(pb, pred, wide)
     assert asg.n_points == 0 and a.last_stats.n_ambiguous == len(pw)
     # without the test the points go to the wrong wall (0.25 m away), which locks the estimate 1.15 m off
-    off = PlaneAssigner(model, None, AssignmentConfig(reject_ambiguous=False), CANYON).assign(pb, pred, wide)
+    off = PlaneAssigner(model, None, AssignmentConfig(reject_ambiguous=False, **LOS_OFF), CANYON).assign(pb, pred, wide)
     assert off.plane_ids == ("c_w3",) and off.n_points == len(pw)
     # a confident prediction at the truth: c_w3 is 1.15 m away (beyond 3 * 0.02 + 0.15): b_w1 keeps them
     ok = a.assign(pb, truth, SMALL_COV)
@@ -155,7 +158,7 @@ def test_ambiguity_rival_gate_closed_form():
     pw = _east_wall_points()
     pb = to_body(POSE0, pw)
     pred = Pose(POSE0.t + np.array([0.60, 0.0, 0.0]), POSE0.theta)
-    a = PlaneAssigner(model, None, AssignmentConfig(), CANYON)
+    a = PlaneAssigner(model, None, AssignmentConfig(**LOS_OFF), CANYON)
     for sx, expected in ((0.14, 0), (0.16, len(pw))):             # 3 * 0.14 + 0.15 = 0.57; 3 * 0.16 + 0.15 = 0.63
         cov = np.diag([sx**2, 1e-8, 1e-8, 1e-12, 1e-12, 1e-12])
         a.assign(pb, pred, cov)

@@ -33,7 +33,7 @@ from georef_fg.estimators import iekf as iekf_mod
 from georef_fg.estimators.iekf import IEKF
 from georef_fg.io.dataset import load_dataset
 from georef_fg.objectspace.assignment import PlaneAssigner
-from georef_fg.pipeline import epoch_interval, make_context, prepare_epochs
+from georef_fg.pipeline import epoch_interval, make_context, prepare_epochs, scanner_origin_b
 
 
 class RecordingAssigner:
@@ -93,7 +93,8 @@ def main() -> None:
     for name, kern in (("numpy", False), ("stages", True), ("numba", True)):
         t0 = time.perf_counter()
         assigners[name] = PlaneAssigner(ds.model, ds.dtm, cfg.assignment, cfg.measurement,
-                                        tuple(cfg.constraints.facades), kernels=kern)
+                                        tuple(cfg.constraints.facades), kernels=kern,
+                                        ray_origin_b=scanner_origin_b(ds))
         ctor[name] = time.perf_counter() - t0
     assigners["stages"]._fused = None            # the stage-wise kernel path
     rows: dict[str, list[dict]] = {name: [] for name in assigners}

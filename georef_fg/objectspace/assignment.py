@@ -77,6 +77,12 @@ and over the assigned planes to name them):
 6. **Minimum support.** Planes with fewer than min_points_per_plane (model) / min_dtm_points_per_cell (DTM)
    surviving points are dropped: a handful of points cannot tell a plane from clutter and adds little.
 
+7. **Line of sight** (`line_of_sight_test`, on by default; `objectspace/visibility.py`): a point whose ray from
+   the scanner meets a model surface (not on the point's own plane) more than `line_of_sight_margin_m` before
+   the point is hidden by the model (a room behind a window, a loggia, a passage) and dropped; then the
+   minimum support again. Applied to the output of steps 1-6 (either path), one open3d `cast_rays` per call;
+   the ray origin is `ray_origin_b` (body frame; the pipeline passes the mean lever arm of the scanners).
+
 **Gate cap from the state's own uncertainty** (`max_state_gate_m`, 1.5 m; 0 = off): max_gate_m caps gates that
 the process noise Sigma_ww widens (decision #18: the courtyard's Table 5.2 Sigma_ww puts every gate at the
 cap while the real prediction error is ~5 cm). The estimators pass, per epoch, the covariance of the state
@@ -102,6 +108,7 @@ by cell id; within a plane the input order), plane_kind "model" / "dtm" / "const
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -199,6 +206,15 @@ def _rate_matrix(theta: FloatArray) -> FloatArray:
     _, p, k = (float(x) for x in theta)
     cp, sp, ck, sk = math.cos(p), math.sin(p), math.cos(k), math.sin(k)
     return np.array([[ck * cp, -sk, 0.0], [sk * cp, ck, 0.0], [-sp, 0.0, 1.0]])
+
+
+def _rotation(theta: FloatArray) -> FloatArray:
+    """conventions.euler_to_matrix for one pose with scalar math (R = Rz(kappa) Ry(phi) Rx(omega))."""
+    o, p, k = (float(x) for x in theta)
+    co, so, cp, sp, ck, sk = math.cos(o), math.sin(o), math.cos(p), math.sin(p), math.cos(k), math.sin(k)
+    return np.array([[ck * cp, ck * sp * so - sk * co, ck * sp * co + sk * so],
+                     [sk * cp, sk * sp * so + ck * co, sk * sp * co - ck * so],
+                     [-sp, cp * so, cp * co]])
 
 
 def _check_cov(pose_cov: FloatArray | None) -> FloatArray | None:
@@ -404,6 +420,7 @@ class PolygonIndex:
         self._ax, self._ay = self.a[:, 0].copy(), self.a[:, 1].copy()
         self._bx, self._by = self.b[:, 0].copy(), self.b[:, 1].copy()
         self.edge_start = np.concatenate([[0], np.cumsum(counts)])
+        self.edge_start64 = np.ascontiguousarray(self.edge_start, dtype=np.int64)   # the kernels' argument type
         self._build_convex(facades)
 
     def _build_convex(self, facades: list[Any]) -> None:
@@ -791,6 +808,7 @@ class AssignmentStats:
     n_surface_rejected: int = 0  # points of model planes dropped by the surface test (step 5)
     n_ambiguous: int = 0         # points that passed gate and polygon of a second facade too (step 2)
     n_occluded: int = 0          # points in front of their facade's wall (robust_gates.occluder_mask, opt-in)
+    n_hidden: int = 0            # points behind a model surface along their ray (step 7, visibility.py)
 
 
 class PlaneAssigner:
@@ -814,10 +832,12 @@ class PlaneAssigner:
 
     def __init__(self, model: Any, dtm: Any | None, cfg: AssignmentConfig, noise: MeasurementNoise,
                  constraint_facades: tuple[str, ...] = (), *, nearest: str = "grid",
-                 kernels: bool | None = None) -> None:
+                 kernels: bool | None = None, ray_origin_b: FloatArray | None = None) -> None:
         if nearest not in ("grid", "open3d"):
             raise ValueError(f"nearest must be 'grid' or 'open3d', got {nearest!r}")
         self.model = model
+        # origin of the laser rays in the body frame (m): the line-of-sight test's ray start (visibility.py)
+        self.ray_origin_b = np.zeros(3) if ray_origin_b is None else np.asarray(ray_origin_b, float).reshape(3)
         self.dtm = dtm if cfg.use_dtm else None
         self.cfg = cfg
         self.noise = noise
@@ -855,6 +875,10 @@ class PlaneAssigner:
         self._kernels = use_kernels(USE_KERNELS if kernels is None else kernels)
         if self._kernels:                        # warm-up: JIT compile / cache load now, not in assign()
             _k.warm_up()
+            if cfg.line_of_sight_test:
+                from georef_fg.objectspace import visibility
+
+                visibility.warm_up()
             pl = self._poly
             self._conv_u8 = np.ascontiguousarray(pl.convex, dtype=np.bool_)
             self._poly_args = (pl.origin, pl.u, pl.v, np.ascontiguousarray(pl.edge_start, dtype=np.int64),
@@ -1120,7 +1144,7 @@ class PlaneAssigner:
         if a is None:
             cfg = self.cfg.model_copy(update={"max_gate_m": key, "max_state_gate_m": 0.0})
             a = PlaneAssigner(self.model, self.dtm, cfg, self.noise, self._constraint_facades,
-                              nearest=self.nearest, kernels=self._kernels)
+                              nearest=self.nearest, kernels=self._kernels, ray_origin_b=self.ray_origin_b)
             self._raised[key] = a
         return a
 
@@ -1138,6 +1162,35 @@ class PlaneAssigner:
             out = sub.assign_with_stats(points_b, pose, pose_cov)
             self.last_stats = sub.last_stats
             return out
+        asg, stats = self._assign_stages(points_b, pose, pose_cov)
+        if self.cfg.line_of_sight_test and asg.points_b.shape[0] and self.model is not None:
+            asg, stats = self._line_of_sight(asg, stats, pose, _rotation(pose.theta))
+        self.last_stats = stats
+        return asg, stats
+
+    def _line_of_sight(self, asg: Assignment, stats: AssignmentStats, pose: Pose, R: FloatArray
+                       ) -> tuple[Assignment, AssignmentStats]:
+        """Step 7: the points hidden behind a model surface dropped (objectspace/visibility.py)."""
+        from georef_fg.objectspace.visibility import drop_hidden_points
+
+        cfg = self.cfg
+        out, n_hidden, n_small = drop_hidden_points(asg, pose, self.model, self.ray_origin_b,
+                                                    cfg.line_of_sight_margin_m, cfg.line_of_sight_buffer_m,
+                                                    cfg.min_points_per_plane, cfg.min_dtm_points_per_cell, R=R,
+                                                    kernels=self._kernels, poly=self._poly)
+        if n_hidden == 0:
+            return asg, stats
+        kinds = np.array(out.plane_kind, dtype=object)
+        is_dtm_pt = (kinds[out.plane_index] == "dtm") if out.points_b.shape[0] else np.zeros(0, dtype=bool)
+        n_dtm_pl = int((kinds == "dtm").sum()) if kinds.size else 0
+        return out, dataclasses.replace(
+            stats, n_hidden=n_hidden, n_small_plane_rejected=stats.n_small_plane_rejected + n_small,
+            n_model_assigned=int((~is_dtm_pt).sum()), n_dtm_assigned=int(is_dtm_pt.sum()),
+            n_model_planes=len(out.plane_ids) - n_dtm_pl, n_dtm_planes=n_dtm_pl)
+
+    def _assign_stages(self, points_b: FloatArray, pose: Pose, pose_cov: FloatArray | None
+                       ) -> tuple[Assignment, AssignmentStats]:
+        """Steps 1-6 of the module docstring (the fused kernels or the stage-wise path)."""
         cfg, noise = self.cfg, self.noise
         P = np.asarray(points_b, dtype=float).reshape(-1, 3)
         N = P.shape[0]

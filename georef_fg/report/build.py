@@ -117,9 +117,11 @@ def make_clouds(data: ResultsData, name: str, fmt: str = "laz", force: bool = Fa
     assigned = n_planes = flags = None
     try:
         from georef_fg.objectspace.assignment import PlaneAssigner
+        from georef_fg.pipeline import scanner_origin_b
 
         assigner = PlaneAssigner(ds.model, ds.dtm, cfg.assignment, cfg.measurement,
-                                 constraint_facades=tuple(cfg.constraints.facades))
+                                 constraint_facades=tuple(cfg.constraints.facades),
+                                 ray_origin_b=scanner_origin_b(ds))
         assigned, n_planes, flags = assign_with_poses(assigner, pts_b, pos, eul, cov)
     except Exception as e:  # noqa: BLE001 - the "all" cloud is still useful
         log.warning("re-assignment for the clouds failed: %s", e)
