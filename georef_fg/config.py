@@ -101,6 +101,9 @@ class AssignmentConfig(_Frozen):
     # max(generalisation_allowance_m, temporal_k * sqrt(scale^2 + pose variance)) is an occluder and dropped
     # (facades with at least temporal_min_sightings sightings; one elimination of the graph per facade)
     temporal_test: bool = False
+    # ... with each sighting in front of its facade's wall compared with the wall sighting nearest in time
+    # (the variance of the difference from the joint leave-out marginal; robust_gates.py step 3, decision #28)
+    temporal_relative: bool = True
     temporal_k: float = Field(3.0, gt=0)
     temporal_min_sightings: int = Field(5, ge=2)
 

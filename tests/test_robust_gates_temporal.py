@@ -202,3 +202,54 @@ def test_sighting_flags_wall_from_the_back_and_pose_variance():
     assert bad2.sum() == occ.sum() - 1 and not bad2[np.flatnonzero(occ)[0]]
     # fewer sightings than min_sightings: nothing is tested
     assert not sighting_flags(fac, h, var, 1, 3.0, 0.15, 0.15, 0.25, n + 1)[0].any()
+
+
+def _chain_tree(n: int, sigma_abs: float, sigma_step: float):
+    """A GaussianBayesTree over X(0..n-1) (6-vectors): prior sigma_abs on X(0), X(k+1) - X(k) with sigma_step
+    per component -- the absolute marginal of every epoch is >= sigma_abs^2, the difference of two epochs
+    k apart has variance k * sigma_step^2 (a random walk), whatever sigma_abs is."""
+    import gtsam
+
+    from georef_fg.estimators.graph.keys import X
+
+    g = gtsam.GaussianFactorGraph()
+    I6 = np.eye(6)
+    g.add(X(0), I6 / sigma_abs, np.zeros(6), gtsam.noiseModel.Unit.Create(6))
+    for k in range(n - 1):
+        g.add(X(k), -I6 / sigma_step, X(k + 1), I6 / sigma_step, np.zeros(6), gtsam.noiseModel.Unit.Create(6))
+    return g.eliminateMultifrontal()
+
+
+def test_relative_variance_of_sightings_near_their_wall():
+    """12 sightings of one facade, the first 4 a panel 0.3 m in front of the wall: with the absolute variance
+    (sigma 0.2 m) they pass (3 sqrt(0.2^2) = 0.6 m > 0.3 m), compared with the nearest wall sighting (the
+    random walk between them, a few mm) they are flagged; the variance is the closed form (k_i - k_r) *
+    sigma_step^2 along the Jacobian, which picks the first translation component here."""
+    from georef_fg.estimators.graph.keys import X
+    from georef_fg.objectspace.robust_gates import _relative_variances, sighting_flags
+
+    cfg = AssignmentConfig(temporal_test=True)
+    n = 12
+    bt = _chain_tree(n, sigma_abs=0.2, sigma_step=0.001)
+    ks = np.arange(n)
+    h = np.r_[np.full(4, 0.3), np.zeros(8)]
+    J = np.zeros((n, 6))
+    J[:, 3] = 1.0                                      # d h / d (translation x)
+    var = np.array([float(J[i] @ np.asarray(bt.marginalCovariance(X(int(k)))) @ J[i]) for i, k in enumerate(ks)])
+    assert np.all(var >= 0.2 ** 2 * (1 - 1e-9))
+    zero = np.zeros(n, dtype=np.int64)
+    bad_abs, _ = sighting_flags(zero, h, var, 1, cfg.temporal_k, cfg.generalisation_allowance_m,
+                                cfg.generalisation_allowance_m, cfg.occluder_quantile, cfg.temporal_min_sightings)
+    assert not bad_abs.any()
+    rel = _relative_variances(bt, h, var, ks, J, 100, cfg)
+    assert sorted(rel) == [100, 101, 102, 103]          # only the panel sightings, numbered from `first`
+    for i in range(4):                                  # nearest wall sighting: epoch 4
+        assert rel[100 + i] == pytest.approx((4 - i) * 0.001 ** 2, rel=1e-6)
+    var2 = var.copy()
+    for i, v in rel.items():
+        var2[i - 100] = v
+    bad_rel, _ = sighting_flags(zero, h, var2, 1, cfg.temporal_k, cfg.generalisation_allowance_m,
+                                cfg.generalisation_allowance_m, cfg.occluder_quantile, cfg.temporal_min_sightings)
+    assert bad_rel.tolist() == [True] * 4 + [False] * 8
+    # a facade without sightings in front keeps every variance
+    assert _relative_variances(bt, np.zeros(n), var, ks, J, 0, cfg) == {}

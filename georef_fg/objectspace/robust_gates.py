@@ -69,8 +69,12 @@ Frames and units as in `objectspace.assignment`: world = local ENU (m), pose cov
    clear majority of them does not); a sighting with
        h_jf - c_f > max(generalisation_allowance_m, temporal_k * sqrt(sc_f^2 + var_jf))
    (IN FRONT of the facade's own wall, one-sided as steps 1 and 2: points behind a wall cannot be an occluder)
-   is dropped in that epoch. The floor keeps parts of a generalised facade that lie up to the allowance in
-   front of the rest. Limits: a facade hidden in all its sightings has no wall to compare with (only the
+   is dropped in that epoch. With `temporal_relative` (default) a sighting that would be dropped with
+   var_jf = 0 but not with it is compared with the facade's wall sighting (the back cluster) nearest in time
+   instead: var_jf becomes Var(h_jf - h_rf) from the joint leave-out marginal of the two epochs
+   (`_relative_variances`; the pose errors of nearby epochs are strongly correlated through the motion model,
+   so the comparison is far more precise than either absolute offset; decision #28). The floor keeps parts
+   of a generalised facade that lie up to the allowance in front of the rest. Limits: a facade hidden in all its sightings has no wall to compare with (only the
    consensus of step 2 can see it); the cost is one elimination of the whole graph per facade and round.
    Needs all epochs: the smoother only (filters decide epoch by epoch). `temporal_facade_mask` is the same
    test on given poses (no leave-out, no pose variance).
@@ -431,6 +435,44 @@ def _sightings(asg: Assignment, pose: Pose) -> tuple[np.ndarray, FloatArray, Flo
     return sel, h[sel], side[sel], N[sel], Jm[sel]
 
 
+def _relative_variances(bt: Any, h: FloatArray, var: FloatArray, ks: np.ndarray, J: FloatArray, first: int,
+                        cfg: Any) -> dict[int, float]:
+    """Var(h_i - h_r) of one facade's sightings that lie in front of its wall by more than the test would allow
+    with var_i = 0, r the wall sighting (back cluster, as `sighting_flags` locates it) nearest in time, from
+    the joint leave-facade-out marginal of X(k_i), X(k_r) (12x12, `jointMarginalCovariance`): the pose errors
+    of nearby epochs are strongly correlated (motion model), so the comparison with the wall is much more
+    precise than either sighting's absolute offset. Returns {first + i: variance} for those sightings (the
+    others keep var_i; a sighting whose variance cannot be formed keeps var_i too)."""
+    from georef_fg.estimators.graph.keys import X
+
+    n = h.size
+    zero = np.zeros(n, dtype=np.int64)
+    bad0, excess = sighting_flags(zero, h, np.zeros(n), 1, cfg.temporal_k, cfg.generalisation_allowance_m,
+                                  cfg.generalisation_allowance_m, cfg.occluder_quantile, cfg.temporal_min_sightings)
+    badv, _ = sighting_flags(zero, h, var, 1, cfg.temporal_k, cfg.generalisation_allowance_m,
+                             cfg.generalisation_allowance_m, cfg.occluder_quantile, cfg.temporal_min_sightings)
+    todo = np.flatnonzero(bad0 & ~badv)
+    if todo.size == 0:
+        return {}
+    back = np.flatnonzero(excess <= cfg.generalisation_allowance_m + 1e-12)   # at the wall (c +- allowance)
+    if back.size == 0:
+        return {}
+    out: dict[int, float] = {}
+    for i in todo:
+        r = back[np.argmin(np.abs(ks[back] - ks[i]))]
+        if ks[r] == ks[i]:
+            continue
+        try:
+            C = np.asarray(bt.jointMarginalCovariance([X(int(ks[i])), X(int(ks[r]))]).fullMatrix())
+        except RuntimeError:
+            continue
+        a = np.concatenate([J[i], -J[r]])
+        v = float(a @ C @ a)
+        if np.isfinite(v) and v >= 0.0:
+            out[first + int(i)] = min(v, float(var[i]) + float(var[r]) + 2.0 * np.sqrt(var[i] * var[r]))
+    return out
+
+
 def leave_facade_out_test(problem: Any, values: Any, old: Any, new: Any, kernel: str, robust_k: float,
                           cfg: Any) -> tuple[list[Assignment], TemporalStats]:
     """The temporal facade test of the batch smoother (module docstring, step 3), on the NEW assignments of all
@@ -472,6 +514,7 @@ def leave_facade_out_test(problem: Any, values: Any, old: Any, new: Any, kernel:
     lin = problem.linearize(values)
     names = {f: i for i, f in enumerate(cand)}
     S_fac, S_h, S_var, S_k, S_j, S_n = [], [], [], [], [], []
+    rel_var: dict[int, float] = {}     # sighting number -> Var(h_i - h_r) against the nearest wall sighting
     for f in cand:
         gf = gtsam.GaussianFactorGraph()
         gf.push_back(lin)
@@ -485,6 +528,8 @@ def leave_facade_out_test(problem: Any, values: Any, old: Any, new: Any, kernel:
             delta = bt.optimize()
         except RuntimeError:                              # f alone made the system determinate: untestable
             continue
+        first = len(S_h)
+        rows_J = []
         for k, j in by_fac[f]:
             p3 = values.atPose3(X(k)).retract(np.asarray(delta.at(X(k))))
             sel, h, _, n, Jm = _sightings(select_planes(new[k], np.arange(new[k].n_planes) == j), pose_of(p3))
@@ -497,9 +542,15 @@ def leave_facade_out_test(problem: Any, values: Any, old: Any, new: Any, kernel:
             S_k.append(k)
             S_j.append(j)
             S_n.append(int(n[0]))
+            rows_J.append(Jm[0])
+        if cfg.temporal_relative and len(S_h) - first >= cfg.temporal_min_sightings:
+            rel_var.update(_relative_variances(bt, np.array(S_h[first:]), np.array(S_var[first:]),
+                                               np.array(S_k[first:]), np.array(rows_J), first, cfg))
     if not S_h:
         return list(new), TemporalStats()
     fa, h, var = np.array(S_fac), np.array(S_h), np.array(S_var)
+    for i, v in rel_var.items():        # the variance of the comparison with the facade's own wall
+        var[i] = v
     bad, excess = sighting_flags(fa, h, var, len(cand), cfg.temporal_k, cfg.generalisation_allowance_m,
                                  cfg.generalisation_allowance_m, cfg.occluder_quantile, cfg.temporal_min_sightings)
     keeps = [np.ones(a.n_planes, dtype=bool) for a in new]
