@@ -104,6 +104,9 @@ class AssignmentConfig(_Frozen):
     # ... with each sighting in front of its facade's wall compared with the wall sighting nearest in time
     # (the variance of the difference from the joint leave-out marginal; robust_gates.py step 3, decision #28)
     temporal_relative: bool = True
+    # ... leaving out, with each facade, the facades of nearly the same normal (within this angle, either sense)
+    # seen during its sightings, so that two contaminated facades cannot mask each other (0 = the facade alone)
+    temporal_group_deg: float = Field(30.0, ge=0, lt=90)
     temporal_k: float = Field(3.0, gt=0)
     temporal_min_sightings: int = Field(5, ge=2)
 

@@ -112,7 +112,8 @@ def test_one_sided_floor_and_min_sightings():
     assert temporal_facade_mask([Assignment.empty()] * 3, poses[:3], 3.0, 0.15, 2)[1].n_sightings == 0
 
 
-def test_smoother_drops_the_occluded_sightings(monkeypatch):
+@pytest.mark.parametrize("group_deg", [0.0, 30.0])
+def test_smoother_drops_the_occluded_sightings(monkeypatch, group_deg):
     """Wiring in the batch smoother (re-assignment rounds): simulated canyon epochs (40, tests/
     test_assignment_kernels) in which the points of the street wall W1_street are moved 0.3 m towards the
     sensor in epochs 15-19 (a panel in front of it). With assignment.temporal_test the smoother's re-assignment
@@ -159,7 +160,7 @@ def test_smoother_drops_the_occluded_sightings(monkeypatch):
     monkeypatch.setattr(rg, "leave_facade_out_test", spy)
     res = {}
     for tt in (False, True):
-        cfg = EstimationConfig(assignment=AssignmentConfig(temporal_test=tt))
+        cfg = EstimationConfig(assignment=AssignmentConfig(temporal_test=tt, temporal_group_deg=group_deg))
         asg = PlaneAssigner(model, dtm, cfg.assignment, cfg.measurement)
         res[tt] = BatchSmoother().run(eps, EstimationContext(cfg, asg, init, dt, model))
     assert "temporal_dropped_sightings" not in res[False].diagnostics
@@ -167,13 +168,16 @@ def test_smoother_drops_the_occluded_sightings(monkeypatch):
     for st in seen:
         assert {(k, pid) for k, pid, _ in st.dropped} == {(k, "W1_street") for k in range(15, 20)}
         assert all(0.2 < e < 0.4 for _, _, e in st.dropped)
+        # grouped: each street wall is left out with the street walls of both sides seen meanwhile
+        assert st.n_tested_facades >= 2
+        assert (st.n_left_out > st.n_tested_facades) if group_deg else (st.n_left_out == st.n_tested_facades)
     assert res[True].n_points[15:20].sum() < res[False].n_points[15:20].sum()
     # the clean epochs: nothing to drop, the same result as without the test
     _, _, clean, _, _ = _canyon_epochs(40, 4)
     seen.clear()
     out = {}
     for tt in (False, True):
-        cfg = EstimationConfig(assignment=AssignmentConfig(temporal_test=tt))
+        cfg = EstimationConfig(assignment=AssignmentConfig(temporal_test=tt, temporal_group_deg=group_deg))
         asg = PlaneAssigner(model, dtm, cfg.assignment, cfg.measurement)
         out[tt] = BatchSmoother().run(clean, EstimationContext(cfg, asg, init, dt, model))
     assert seen and all(st.n_dropped == 0 and st.n_sightings > 200 for st in seen)

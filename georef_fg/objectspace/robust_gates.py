@@ -69,7 +69,11 @@ Frames and units as in `objectspace.assignment`: world = local ENU (m), pose cov
    clear majority of them does not); a sighting with
        h_jf - c_f > max(generalisation_allowance_m, temporal_k * sqrt(sc_f^2 + var_jf))
    (IN FRONT of the facade's own wall, one-sided as steps 1 and 2: points behind a wall cannot be an occluder)
-   is dropped in that epoch. With `temporal_relative` (default) a sighting that would be dropped with
+   is dropped in that epoch. With `temporal_group_deg` (30 deg by default) the leave-out removes, with f, every
+   model facade whose normal is within that angle of f's (either sense) and that is seen during f's sightings:
+   two contaminated facades that share the information along their normal (two transverse walls at the start,
+   each with a panel in front) would otherwise mask each other (decision #28); if the group leaves the system
+   singular, f alone is left out. With `temporal_relative` (default) a sighting that would be dropped with
    var_jf = 0 but not with it is compared with the facade's wall sighting (the back cluster) nearest in time
    instead: var_jf becomes Var(h_jf - h_rf) from the joint leave-out marginal of the two epochs
    (`_relative_variances`; the pose errors of nearby epochs are strongly correlated through the motion model,
@@ -337,6 +341,8 @@ class TemporalStats:
     n_dropped: int = 0
     n_dropped_points: int = 0
     dropped: tuple[tuple[int, str, float], ...] = ()
+    n_tested_facades: int = 0
+    n_left_out: int = 0          # facades left out over all tests (= n_tested_facades without grouping)
 
 
 def temporal_facade_mask(assignments: Any, poses: Any, k: float, floor_m: float, min_sightings: int,
@@ -503,31 +509,57 @@ def leave_facade_out_test(problem: Any, values: Any, old: Any, new: Any, kernel:
     cand = [f for f, sg in by_fac.items() if len(sg) >= cfg.temporal_min_sightings]
     if not cand:
         return list(new), TemporalStats()
-    old_rows: dict[str, list[tuple[int, np.ndarray]]] = {f: [] for f in cand}
+    group_cos = np.cos(np.radians(getattr(cfg, "temporal_group_deg", 0.0)))
+    grouped = getattr(cfg, "temporal_group_deg", 0.0) > 0.0
+    old_rows: dict[str, list[tuple[int, np.ndarray]]] = {}
+    normal: dict[str, np.ndarray] = {}
+    span: dict[str, tuple[int, int]] = {}
     for k, a in enumerate(old):
         pi = np.asarray(a.plane_index, dtype=np.int64)
         for j, (pid, kd) in enumerate(zip(a.plane_ids, a.plane_kind)):
-            if kd == "model" and pid in old_rows:
+            if kd == "model" and (grouped or pid in by_fac):
                 rows = np.flatnonzero(pi == j)
                 if rows.size:
-                    old_rows[pid].append((k, rows))
+                    old_rows.setdefault(pid, []).append((k, rows))
+                    normal.setdefault(pid, a.normals[rows[0]])
+                    k0, k1 = span.get(pid, (k, k))
+                    span[pid] = (min(k0, k), max(k1, k))
+
+    def group_of(f: str) -> list[str]:
+        """f and, with temporal_group_deg > 0, every model facade of nearly the same normal (within that angle,
+        either sense) seen during f's sightings: the facades that share f's information along its normal."""
+        if not grouped or f not in normal:
+            return [f]
+        k0, k1 = by_fac[f][0][0], by_fac[f][-1][0]
+        return [f] + [g for g in old_rows if g != f and abs(float(normal[g] @ normal[f])) >= group_cos
+                      and span[g][0] <= k1 and span[g][1] >= k0]
     lin = problem.linearize(values)
     names = {f: i for i, f in enumerate(cand)}
     S_fac, S_h, S_var, S_k, S_j, S_n = [], [], [], [], [], []
     rel_var: dict[int, float] = {}     # sighting number -> Var(h_i - h_r) against the nearest wall sighting
+    n_tested = n_left_total = 0
     for f in cand:
-        gf = gtsam.GaussianFactorGraph()
-        gf.push_back(lin)
-        for k, rows in old_rows[f]:
-            a = old[k]
-            lf = fac.point_plane_group_factor(X(k), a.points_b[rows], a.normals[rows], a.offsets[rows],
-                                              a.sigma_m[rows], kernel, robust_k).linearize(values)
-            gf.push_back(gtsam.HessianFactor(lf).negate())
-        try:
-            bt = gf.eliminateMultifrontal()
-            delta = bt.optimize()
-        except RuntimeError:                              # f alone made the system determinate: untestable
+        bt = None
+        for group in ([group_of(f), [f]] if grouped else [[f]]):
+            n_left = len(group)
+            gf = gtsam.GaussianFactorGraph()
+            gf.push_back(lin)
+            for g in group:
+                for k, rows in old_rows.get(g, ()):
+                    a = old[k]
+                    lf = fac.point_plane_group_factor(X(k), a.points_b[rows], a.normals[rows], a.offsets[rows],
+                                                      a.sigma_m[rows], kernel, robust_k).linearize(values)
+                    gf.push_back(gtsam.HessianFactor(lf).negate())
+            try:
+                bt = gf.eliminateMultifrontal()
+                delta = bt.optimize()
+                break
+            except RuntimeError:                          # the group made the system determinate
+                bt = None
+        if bt is None:                                    # f alone made the system determinate: untestable
             continue
+        n_tested += 1
+        n_left_total += n_left
         first = len(S_h)
         rows_J = []
         for k, j in by_fac[f]:
@@ -559,4 +591,5 @@ def leave_facade_out_test(problem: Any, values: Any, old: Any, new: Any, kernel:
         keeps[S_k[i]][S_j[i]] = False
         dropped.append((S_k[i], cand[fa[i]], float(excess[i])))
     out = [select_planes(a, kp) for a, kp in zip(new, keeps)]
-    return out, TemporalStats(int(h.size), int(bad.sum()), int(np.array(S_n)[bad].sum()), tuple(dropped))
+    return out, TemporalStats(int(h.size), int(bad.sum()), int(np.array(S_n)[bad].sum()), tuple(dropped),
+                              n_tested, n_left_total)
