@@ -138,3 +138,24 @@ def test_every_possible_cap_is_built_in_the_constructor(model):
         cap = a.gate_cap_for_state(np.eye(3) * s**2)
         assert cap is None or round(cap, 6) in a._raised
     assert _assigner(model, max_gate_m=0.5, max_state_gate_m=0.5)._raised == {}
+
+
+def test_cap_trace_shortcut_equals_the_eigenvalue_rule(model):
+    """gate_cap_for_state skips the eigen-decomposition when even the trace (>= the largest eigenvalue) gives
+    no raise: on random covariances of every scale around the threshold it returns what the largest
+    eigenvalue itself gives."""
+    rng = np.random.default_rng(24)
+    a = _assigner(model, max_gate_m=0.5, max_state_gate_m=1.5)
+    cfg = a.cfg
+    n_raised = n_none = 0
+    for _ in range(400):
+        A = rng.normal(size=(3, 3)) * rng.uniform(0.01, 0.2)
+        C = A @ A.T
+        lam = float(np.linalg.eigvalsh(C)[-1])
+        cap = min(cfg.max_state_gate_m, cfg.gate_k_sigma * math.sqrt(lam) + cfg.generalisation_allowance_m)
+        want = None if cap <= cfg.max_gate_m + 1e-9 else min(cfg.max_state_gate_m, math.ceil(cap / 0.1 - 1e-9) * 0.1)
+        got = a.gate_cap_for_state(C)
+        assert (got is None and want is None) or got == pytest.approx(want, abs=1e-12)
+        n_raised += got is not None
+        n_none += got is None
+    assert n_raised > 50 and n_none > 50

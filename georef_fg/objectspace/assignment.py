@@ -1116,6 +1116,12 @@ class PlaneAssigner:
         if not cfg.max_state_gate_m:
             return None
         C = np.asarray(state_cov, dtype=float)[0:3, 0:3]
+        tr = float(C[0, 0] + C[1, 1] + C[2, 2])
+        if not math.isfinite(tr):
+            return None
+        # the largest eigenvalue is at most the trace: the usual epoch needs no eigen-decomposition
+        if cfg.gate_k_sigma * math.sqrt(max(tr, 0.0)) + cfg.generalisation_allowance_m <= cfg.max_gate_m + 1e-9:
+            return None
         if not np.isfinite(C).all():
             return None
         sig = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (C + C.T))[-1]), 0.0))
