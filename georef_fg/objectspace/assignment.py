@@ -855,6 +855,7 @@ class PlaneAssigner:
                 log.warning("constraint facade %s is a %s, which the assignment does not use", f.id, f.kind)
         self._constraint_facades = tuple(constraint_facades)
         self._raised: dict[float, "PlaneAssigner"] = {}   # assigners for raised gate caps (max_state_gate_m)
+        self._los: Any = None                              # visibility.LineOfSight, built on first use
         self._facade_ids = tuple(ids)
         self._facade_kind = tuple("constraint" if i in cset else "model" for i in ids)
         self._has_facades = any(f.kind in self._kinds for f in facades)
@@ -894,6 +895,14 @@ class PlaneAssigner:
         n_cells = int(getattr(self.dtm, "n_cells", 0)) if self.dtm is not None else 0
         if 0 < n_cells <= _PREFILL_CELLS:        # warm-up: all cell planes now (~0.1 s), not in the first epochs
             self._cell_planes(np.arange(n_cells))
+        if cfg.line_of_sight_test and model is not None and len(model):
+            # warm-up: the line-of-sight test and its all-surface BVH now, not inside the first (timed) epoch
+            from georef_fg.objectspace.visibility import LineOfSight
+
+            self._los = LineOfSight(model, self.ray_origin_b, cfg.line_of_sight_margin_m, cfg.line_of_sight_buffer_m,
+                                    cfg.min_points_per_plane, cfg.min_dtm_points_per_cell, kernels=self._kernels,
+                                    poly=self._poly)
+            self._los._parts()
         # kernels: the whole assign() in three kernel calls where the configuration allows (FusedAssigner)
         self._fused = _k.FusedAssigner(self) if _k.FusedAssigner.applies(self) else None
         # warm-up: the assigners of every raised cap gate_cap_for_state can return (~0.03-0.05 s each), now
@@ -1177,13 +1186,14 @@ class PlaneAssigner:
     def _line_of_sight(self, asg: Assignment, stats: AssignmentStats, pose: Pose, R: FloatArray
                        ) -> tuple[Assignment, AssignmentStats]:
         """Step 7: the points hidden behind a model surface dropped (objectspace/visibility.py)."""
-        from georef_fg.objectspace.visibility import drop_hidden_points
+        if self._los is None:
+            from georef_fg.objectspace.visibility import LineOfSight
 
-        cfg = self.cfg
-        out, n_hidden, n_small = drop_hidden_points(asg, pose, self.model, self.ray_origin_b,
-                                                    cfg.line_of_sight_margin_m, cfg.line_of_sight_buffer_m,
-                                                    cfg.min_points_per_plane, cfg.min_dtm_points_per_cell, R=R,
-                                                    kernels=self._kernels, poly=self._poly)
+            cfg = self.cfg
+            self._los = LineOfSight(self.model, self.ray_origin_b, cfg.line_of_sight_margin_m,
+                                    cfg.line_of_sight_buffer_m, cfg.min_points_per_plane,
+                                    cfg.min_dtm_points_per_cell, kernels=self._kernels, poly=self._poly)
+        out, n_hidden, n_small = self._los.drop(asg, pose, R)
         if n_hidden == 0:
             return asg, stats
         kinds = np.array(out.plane_kind, dtype=object)

@@ -44,7 +44,7 @@ from georef_fg.objectspace.assignment_kernels import _inside_general
 from georef_fg.conventions import FloatArray, Pose
 from georef_fg.estimators.base import Assignment
 
-__all__ = ["hidden_points", "drop_hidden_points", "warm_up"]
+__all__ = ["hidden_points", "drop_hidden_points", "LineOfSight", "warm_up"]
 
 
 def hidden_points(points_w: FloatArray, origin_w: FloatArray, normals: FloatArray, offsets: FloatArray,
@@ -99,32 +99,6 @@ def _hidden(ray_w: FloatArray, origin_w: FloatArray, normals: FloatArray, offset
     cand, x = cand[off_plane], x[off_plane]
     if cand.size:
         out[cand[poly.inside(x, f[cand], buffer_m)]] = True
-    return out
-
-
-def _hidden_kernels(points_b: FloatArray, origin_b: FloatArray, R: FloatArray, t: FloatArray, normals: FloatArray,
-                    offsets: FloatArray, model: Any, margin_m: float, buffer_m: float, poly: Any) -> np.ndarray:
-    """_hidden on body points with the numba kernels, in two open3d calls: `test_occlusions` of every ray cut
-    margin_m short of its point (any surface before r_i - margin?), then `cast_rays` for the few occluded rays
-    only (the first hit; the same rule as the reference, whose first hit is the same surface)."""
-    from georef_fg._o3d import o3d
-
-    scene, _, TF, off = model._scene(None)
-    M = points_b.shape[0]
-    rays32 = np.empty((M, 6), dtype=np.float32)
-    ray = np.empty((M, 3))
-    scale = np.empty(M)
-    o = _rays_kernel(points_b, origin_b, R, t, np.asarray(off, dtype=float), float(margin_m), rays32, ray, scale)
-    occ = scene.test_occlusions(o3d.core.Tensor(rays32), tnear=0.0, tfar=1.0).numpy()
-    out = np.zeros(M, dtype=np.bool_)
-    cand = np.flatnonzero(occ)
-    if cand.size == 0:
-        return out
-    ans = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays32[cand])))
-    sc = ans["t_hit"].numpy()
-    prim = ans["primitive_ids"].numpy()
-    _classify_kernel(cand, sc, prim, TF, ray, scale, o, normals, offsets, float(margin_m), float(buffer_m),
-                     poly.origin, poly.u, poly.v, poly.edge_start64, poly._ax, poly._ay, poly._bx, poly._by, out)
     return out
 
 
@@ -199,6 +173,91 @@ def warm_up() -> None:
                      np.zeros(2, dtype=np.int64), e2[0], e2[0], e2[0], e2[0], np.zeros(1, dtype=np.bool_))
 
 
+class LineOfSight:
+    """The test bound to one model (open3d scene, triangle -> facade map, polygon index) and its settings, so
+    that the per-epoch call does no look-ups (`PlaneAssigner` builds one). Picklable: the open3d scene is
+    fetched from the model on first use (`BuildingModel` rebuilds it after unpickling)."""
+
+    def __init__(self, model: Any, origin_b: FloatArray, margin_m: float, buffer_m: float, min_model_points: int,
+                 min_dtm_points: int, kernels: bool | None = None, poly: Any = None) -> None:
+        self.model = model
+        self.origin_b = np.ascontiguousarray(origin_b, dtype=float).reshape(3)
+        self.margin_m, self.buffer_m = float(margin_m), float(buffer_m)
+        self.min_model_points, self.min_dtm_points = int(min_model_points), int(min_dtm_points)
+        self.kernels = use_kernels(kernels)
+        self.poly = _poly_of(model, poly)
+        self._scene_parts: tuple | None = None
+
+    def __getstate__(self) -> dict:
+        d = dict(self.__dict__)
+        d["_scene_parts"] = None
+        return d
+
+    def _parts(self) -> tuple | None:
+        """(scene, TF, off, Tensor) or None when the model has no mesh."""
+        if self._scene_parts is None:
+            if self.model is None or len(self.model) == 0:
+                return None
+            scene, _, TF, off = self.model._scene(None)
+            if scene is None:
+                return None
+            from georef_fg._o3d import o3d
+
+            self._scene_parts = (scene, TF, np.asarray(off, dtype=float), o3d.core.Tensor)
+        return self._scene_parts
+
+    def drop(self, asg: Assignment, pose: Pose, R: FloatArray | None = None) -> tuple[Assignment, int, int]:
+        """`drop_hidden_points` with these settings."""
+        M = asg.points_b.shape[0]
+        parts = self._parts() if M else None
+        if parts is None:
+            return asg, 0, 0
+        R = pose.R if R is None else R
+        if self.kernels:
+            hidden = self._hidden_kernels(parts, kernel_array(asg.points_b), kernel_array(R),
+                                          kernel_array(pose.t), kernel_array(asg.normals),
+                                          kernel_array(asg.offsets))
+        else:
+            ob = self.origin_b
+            hidden = _hidden((asg.points_b - ob) @ R.T, R @ ob + pose.t, asg.normals, asg.offsets, self.model,
+                             self.margin_m, self.buffer_m, self.poly)
+        n_hidden = int(np.count_nonzero(hidden))
+        if n_hidden == 0:
+            return asg, 0, 0
+        min_points = np.array([self.min_dtm_points if k == "dtm" else self.min_model_points
+                               for k in asg.plane_kind], dtype=np.int64)
+        keep, big, n_small = _support(asg.plane_index, hidden, min_points)
+        new_index = np.cumsum(big) - 1
+        out = Assignment(points_b=asg.points_b[keep], normals=asg.normals[keep], offsets=asg.offsets[keep],
+                         sigma_m=asg.sigma_m[keep], plane_index=new_index[asg.plane_index[keep]].astype(np.int64),
+                         plane_ids=tuple(p for p, b in zip(asg.plane_ids, big) if b),
+                         plane_kind=tuple(k for k, b in zip(asg.plane_kind, big) if b),
+                         n_rejected=int(asg.n_rejected + M - np.count_nonzero(keep)))
+        return out, n_hidden, n_small
+
+    def _hidden_kernels(self, parts: tuple, points_b: FloatArray, R: FloatArray, t: FloatArray,
+                        normals: FloatArray, offsets: FloatArray) -> np.ndarray:
+        """The hidden-point rule with the numba kernels, in two open3d calls: `test_occlusions` of every ray cut
+        margin short of its point (any surface before r_i - margin?), then `cast_rays` for the few occluded
+        rays only (the first hit; the same rule as the reference, whose first hit is the same surface)."""
+        scene, TF, off, Tensor = parts
+        M = points_b.shape[0]
+        rays32 = np.empty((M, 6), dtype=np.float32)
+        ray = np.empty((M, 3))
+        scale = np.empty(M)
+        o = _rays_kernel(points_b, self.origin_b, R, t, off, self.margin_m, rays32, ray, scale)
+        cand = np.flatnonzero(scene.test_occlusions(Tensor(rays32), tnear=0.0, tfar=1.0).numpy())
+        out = np.zeros(M, dtype=np.bool_)
+        if cand.size == 0:
+            return out
+        ans = scene.cast_rays(Tensor(np.ascontiguousarray(rays32[cand])))
+        pl = self.poly
+        _classify_kernel(cand, ans["t_hit"].numpy(), ans["primitive_ids"].numpy(), TF, ray, scale, o, normals,
+                         offsets, self.margin_m, self.buffer_m, pl.origin, pl.u, pl.v, pl.edge_start64, pl._ax,
+                         pl._ay, pl._bx, pl._by, out)
+        return out
+
+
 def drop_hidden_points(asg: Assignment, pose: Pose, model: Any, origin_b: FloatArray, margin_m: float,
                        buffer_m: float, min_model_points: int, min_dtm_points: int, R: FloatArray | None = None,
                        kernels: bool | None = None, poly: Any = None) -> tuple[Assignment, int, int]:
@@ -206,30 +265,7 @@ def drop_hidden_points(asg: Assignment, pose: Pose, model: Any, origin_b: FloatA
     if already at hand; origin_b (3,) body frame m: the ray origin; poly: the `assignment.PolygonIndex` of
     model.facades, built if None), then without the planes left below their minimum support. Returns
     (assignment, number of hidden points, number of further points of planes that fell below the minimum);
-    both count as rejected. kernels: the numba kernels (None: if numba is there)."""
-    M = asg.points_b.shape[0]
-    if M == 0 or model is None or len(model) == 0 or model._scene(None)[0] is None:
-        return asg, 0, 0
-    R = pose.R if R is None else np.asarray(R, dtype=float)
-    ob = np.asarray(origin_b, dtype=float).reshape(3)
-    poly = _poly_of(model, poly)
-    if use_kernels(kernels):
-        hidden = _hidden_kernels(kernel_array(asg.points_b), ob, kernel_array(R), kernel_array(pose.t),
-                                 kernel_array(asg.normals), kernel_array(asg.offsets), model, margin_m, buffer_m,
-                                 poly)
-    else:
-        ray = (asg.points_b - ob) @ R.T
-        hidden = _hidden(ray, R @ ob + pose.t, asg.normals, asg.offsets, model, margin_m, buffer_m, poly)
-    n_hidden = int(np.count_nonzero(hidden))
-    if n_hidden == 0:
-        return asg, 0, 0
-    min_points = np.array([min_dtm_points if k == "dtm" else min_model_points for k in asg.plane_kind],
-                          dtype=np.int64)
-    keep, big, n_small = _support(asg.plane_index, hidden, min_points)
-    new_index = np.cumsum(big) - 1
-    out = Assignment(points_b=asg.points_b[keep], normals=asg.normals[keep], offsets=asg.offsets[keep],
-                     sigma_m=asg.sigma_m[keep], plane_index=new_index[asg.plane_index[keep]].astype(np.int64),
-                     plane_ids=tuple(p for p, b in zip(asg.plane_ids, big) if b),
-                     plane_kind=tuple(k for k, b in zip(asg.plane_kind, big) if b),
-                     n_rejected=int(asg.n_rejected + M - np.count_nonzero(keep)))
-    return out, n_hidden, n_small
+    both count as rejected. kernels: the numba kernels (None: if numba is there). One-off form of
+    `LineOfSight.drop`."""
+    return LineOfSight(model, origin_b, margin_m, buffer_m, min_model_points, min_dtm_points, kernels,
+                       poly).drop(asg, pose, R)
