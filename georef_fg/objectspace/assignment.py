@@ -855,7 +855,7 @@ class PlaneAssigner:
                 log.warning("constraint facade %s is a %s, which the assignment does not use", f.id, f.kind)
         self._constraint_facades = tuple(constraint_facades)
         self._raised: dict[float, "PlaneAssigner"] = {}   # assigners for raised gate caps (max_state_gate_m)
-        self._los: Any = None                              # visibility.LineOfSight, built on first use
+        self._los: Any = None        # visibility.LineOfSight (built below when line_of_sight_test is on)
         self._facade_ids = tuple(ids)
         self._facade_kind = tuple("constraint" if i in cset else "model" for i in ids)
         self._has_facades = any(f.kind in self._kinds for f in facades)
@@ -1178,7 +1178,7 @@ class PlaneAssigner:
             self.last_stats = sub.last_stats
             return out
         asg, stats = self._assign_stages(points_b, pose, pose_cov)
-        if self.cfg.line_of_sight_test and asg.points_b.shape[0] and self.model is not None:
+        if self._los is not None and asg.points_b.shape[0]:
             asg, stats = self._line_of_sight(asg, stats, pose, _rotation(pose.theta))
         self.last_stats = stats
         return asg, stats
@@ -1186,13 +1186,6 @@ class PlaneAssigner:
     def _line_of_sight(self, asg: Assignment, stats: AssignmentStats, pose: Pose, R: FloatArray
                        ) -> tuple[Assignment, AssignmentStats]:
         """Step 7: the points hidden behind a model surface dropped (objectspace/visibility.py)."""
-        if self._los is None:
-            from georef_fg.objectspace.visibility import LineOfSight
-
-            cfg = self.cfg
-            self._los = LineOfSight(self.model, self.ray_origin_b, cfg.line_of_sight_margin_m,
-                                    cfg.line_of_sight_buffer_m, cfg.min_points_per_plane,
-                                    cfg.min_dtm_points_per_cell, kernels=self._kernels, poly=self._poly)
         out, n_hidden, n_small = self._los.drop(asg, pose, R)
         if n_hidden == 0:
             return asg, stats

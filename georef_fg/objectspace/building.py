@@ -459,22 +459,28 @@ class BuildingModel:
 
         origin_w (3,) world m, one origin for all rays; rays_w (N,3) world directions (any length, not zero)."""
         D = np.asarray(rays_w, dtype=float).reshape(-1, 3)
-        return self.first_hit_parameter(origin_w, D) * np.sqrt(np.einsum("ij,ij->i", D, D))
+        return self.first_hits(origin_w, D)[0] * np.sqrt(np.einsum("ij,ij->i", D, D))
 
-    def first_hit_parameter(self, origin_w: ArrayLike, rays_w: ArrayLike) -> FloatArray:
-        """s (N,): the first surface of the model (every kind) along ray i is at origin_w + s_i rays_w[i]
-        (inf: no hit; rays_w (N,3) world, m, finite and not zero). open3d `RaycastingScene.cast_rays` on the
-        earcut mesh (float32 about the mesh centre: sub-mm)."""
+    def first_hits(self, origin_w: ArrayLike, rays_w: ArrayLike) -> tuple[FloatArray, np.ndarray]:
+        """The first surface of the model (every kind) along each ray: s (N,) with the hit at
+        origin_w + s_i rays_w[i] (inf: no hit) and its facade index (N,) (-1: no hit). rays_w (N,3) world, m,
+        finite and not zero. open3d `RaycastingScene.cast_rays` on the earcut mesh (float32 about the mesh
+        centre: sub-mm)."""
         D = np.asarray(rays_w, dtype=float).reshape(-1, 3)
-        scene, _, _, off = self._scene(None)
+        scene, _, TF, off = self._scene(None)
         if scene is None or D.shape[0] == 0:
-            return np.full(D.shape[0], np.inf)
+            return np.full(D.shape[0], np.inf), np.full(D.shape[0], -1, dtype=np.int64)
         from georef_fg._o3d import o3d
 
         rays = np.empty((D.shape[0], 6), dtype=np.float32)
         rays[:, :3] = np.asarray(origin_w, dtype=float) - off
         rays[:, 3:] = D
-        return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(float)
+        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        s = ans["t_hit"].numpy().astype(float)
+        hit = np.isfinite(s)
+        facade = np.full(D.shape[0], -1, dtype=np.int64)
+        facade[hit] = TF[ans["primitive_ids"].numpy()[hit].astype(np.int64)]
+        return s, facade
 
     def closest_facade(self, points_w: ArrayLike, kinds: Iterable[str] | None = None, refine: bool = True
                        ) -> tuple[np.ndarray, FloatArray, FloatArray]:

@@ -78,7 +78,8 @@ Frames and units as in `objectspace.assignment`: world = local ENU (m), pose cov
    instead: var_jf becomes Var(h_jf - h_rf) from the joint leave-out marginal of the two epochs
    (`_relative_variances`; the pose errors of nearby epochs are strongly correlated through the motion model,
    so the comparison is far more precise than either absolute offset; decision #28). The floor keeps parts
-   of a generalised facade that lie up to the allowance in front of the rest. Limits: a facade hidden in all its sightings has no wall to compare with (only the
+   of a generalised facade that lie up to the allowance in front of the rest. Limits: a facade hidden in all
+   its sightings has no wall to compare with (only the
    consensus of step 2 can see it); the cost is one elimination of the whole graph per facade and round.
    Needs all epochs: the smoother only (filters decide epoch by epoch). `temporal_facade_mask` is the same
    test on given poses (no leave-out, no pose variance).
@@ -509,8 +510,8 @@ def leave_facade_out_test(problem: Any, values: Any, old: Any, new: Any, kernel:
     cand = [f for f, sg in by_fac.items() if len(sg) >= cfg.temporal_min_sightings]
     if not cand:
         return list(new), TemporalStats()
-    group_cos = np.cos(np.radians(getattr(cfg, "temporal_group_deg", 0.0)))
-    grouped = getattr(cfg, "temporal_group_deg", 0.0) > 0.0
+    grouped = cfg.temporal_group_deg > 0.0
+    group_cos = np.cos(np.radians(cfg.temporal_group_deg))
     old_rows: dict[str, list[tuple[int, np.ndarray]]] = {}
     normal: dict[str, np.ndarray] = {}
     span: dict[str, tuple[int, int]] = {}
@@ -540,7 +541,8 @@ def leave_facade_out_test(problem: Any, values: Any, old: Any, new: Any, kernel:
     n_tested = n_left_total = 0
     for f in cand:
         bt = None
-        for group in ([group_of(f), [f]] if grouped else [[f]]):
+        group = group_of(f)
+        for group in ([group, [f]] if len(group) > 1 else [group]):
             n_left = len(group)
             gf = gtsam.GaussianFactorGraph()
             gf.push_back(lin)

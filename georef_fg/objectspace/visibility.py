@@ -65,30 +65,14 @@ def _poly_of(model: Any, poly: Any) -> Any:
     return poly
 
 
-def _cast(model: Any, origin_w: FloatArray, ray_w: FloatArray) -> tuple[FloatArray, np.ndarray]:
-    """open3d's first hit along the rays: parameter s (N,) (inf: none) and the hit facade index (N,) (model
-    order; meaningless where s is inf)."""
-    from georef_fg._o3d import o3d
-
-    scene, _, TF, off = model._scene(None)
-    rays32 = np.empty((ray_w.shape[0], 6), dtype=np.float32)
-    rays32[:, :3] = origin_w - off
-    rays32[:, 3:] = ray_w
-    ans = scene.cast_rays(o3d.core.Tensor(rays32))
-    s = ans["t_hit"].numpy().astype(float)
-    prim = ans["primitive_ids"].numpy().astype(np.int64)
-    prim[~np.isfinite(s)] = 0
-    return s, TF[prim]
-
-
 def _hidden(ray_w: FloatArray, origin_w: FloatArray, normals: FloatArray, offsets: FloatArray, model: Any,
             margin_m: float, buffer_m: float, poly: Any) -> np.ndarray:
     """hidden_points with the rays p_i - o given (world, m): t_i = s_i r_i with s_i the first hit's parameter
     along ray i (s = 1 at the point). The numpy reference."""
     n = ray_w.shape[0]
-    if n == 0 or model is None or len(model) == 0 or model._scene(None)[0] is None:
+    if n == 0 or model is None or len(model) == 0:
         return np.zeros(n, dtype=bool)
-    s, f = _cast(model, origin_w, ray_w)
+    s, f = model.first_hits(origin_w, ray_w)
     rng = np.sqrt(np.einsum("ij,ij->i", ray_w, ray_w))
     cand = np.flatnonzero(s * rng < rng - margin_m)
     out = np.zeros(n, dtype=bool)
