@@ -137,6 +137,9 @@ class GraphConfig(_Frozen):
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"
     robust_k: float = Field(1.345, gt=0)
     robust_pose_prior: bool = False
+    # innovation gate of the incremental loops (iSAM2 filter, fixed-lag smoother) at the prediction, the IEKF's
+    # rule (estimators.innovation_gate); None = off
+    innovation_gate_k: float | None = Field(None, gt=0)
     smoother_max_rounds: int = Field(3, ge=1)
     smoother_assignment_change: float = Field(0.01, gt=0)
     fixed_lag_s: float = Field(1.0, gt=0)

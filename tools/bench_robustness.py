@@ -28,7 +28,10 @@ Each dataset is run with these settings of the scenario's estimation config (--s
   robust      kernels + the robust gates of the assignment (assignment.occluder_test = true,
               assignment.facade_consensus = true, assignment.temporal_test = true: the smoother's temporal
               facade test; georef_fg/objectspace/robust_gates.py);
-  robust-epoch  robust without the temporal facade test (the per-epoch gates only; not run by default).
+  robust-epoch  robust without the temporal facade test (the per-epoch gates only; not run by default);
+  robust-gated  robust + the innovation gate in the incremental graph loops, graph.innovation_gate_k = --gate-k
+              (the iSAM2 filter then makes the IEKF's gate decisions; georef_fg/estimators/innovation_gate.py;
+              the smoother starts from that filter pass; not run by default).
 Printed per estimator and setting: 3-D RMSE (laser tracker reference) of the clean run and of every faulted
 dataset with its rise over the clean run of the same setting (%), and the maximum 3-D position deviation of the
 burst run from the clean run (cm, over all epochs, so during and after the burst; the burst epochs must be
@@ -55,10 +58,12 @@ FAULTED = (("faulted", "fault"), ("oracle", "oracle"), ("faulted_facade", "fault
            ("oracle_facade", "oracle-wall"))
 
 
-def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True, temporal: bool = True):
-    """The "kernels" (gates=False), "robust" or "robust-epoch" (temporal=False) settings of the module
-    docstring."""
-    graph = cfg.graph.model_copy(update={"robust_kernel": kernel, "robust_pose_prior": True})
+def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True, temporal: bool = True,
+                  graph_gate: bool = False):
+    """The "kernels" (gates=False), "robust", "robust-epoch" (temporal=False) or "robust-gated" (graph_gate=True)
+    settings of the module docstring."""
+    graph = cfg.graph.model_copy(update={"robust_kernel": kernel, "robust_pose_prior": True,
+                                         "innovation_gate_k": gate_k if graph_gate else None})
     iekf = cfg.iekf.model_copy(update={"innovation_gate_k": gate_k})
     upd = {"graph": graph, "iekf": iekf}
     if gates:
@@ -115,9 +120,11 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
     all_settings = {"non-robust": sc0.estimation,
                     "kernels": robust_config(sc0.estimation, gate_k, kernel, gates=False),
                     "robust": robust_config(sc0.estimation, gate_k, kernel),
-                    "robust-epoch": robust_config(sc0.estimation, gate_k, kernel, temporal=False)}
+                    "robust-epoch": robust_config(sc0.estimation, gate_k, kernel, temporal=False),
+                    "robust-gated": robust_config(sc0.estimation, gate_k, kernel, graph_gate=True)}
     settings = {k: v for k, v in all_settings.items()
-                if (setting_names is None and k != "robust-epoch") or (setting_names and k in setting_names)}
+                if (setting_names is None and k not in ("robust-epoch", "robust-gated"))
+                or (setting_names and k in setting_names)}
     clutter: dict = {}
     runs: dict = {}
     positions: dict = {}
@@ -232,9 +239,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated subset of clean,faulted,oracle,faulted_facade,oracle_facade,burst "
                          "(default: all but oracle_facade)")
     ap.add_argument("--settings", default="",
-                    help="comma-separated subset of non-robust,kernels,robust,robust-epoch (default: the first 3)")
+                    help="comma-separated subset of non-robust,kernels,robust,robust-epoch,robust-gated "
+                         "(default: the first 3)")
     ap.add_argument("--estimators", default="smoother,iekf,isam2")
-    ap.add_argument("--gate-k", type=float, default=3.0, help="IEKF innovation gate (robust setting)")
+    ap.add_argument("--gate-k", type=float, default=3.0, help="innovation gate k (IEKF; graph loops with robust-gated)")
     ap.add_argument("--kernel", default="huber", choices=("huber", "cauchy"))
     ap.add_argument("--faulted", type=Path, default=None, help="another scenario for 'fault' (default: above)")
     ap.add_argument("--json", type=Path, default=REPO / "results" / "bench_robustness.json")

@@ -39,6 +39,7 @@ from georef_fg.estimators.base import (Assignment, Epoch, EstimationContext, Est
                                        ProgressCallback, assign_with_cap, state_gate_cap)
 from georef_fg._numba import kernel_array, use_kernels
 from georef_fg.estimators import iekf_kernels as _k
+from georef_fg.estimators.innovation_gate import gate_pose
 from georef_fg.estimators.state import (KINEMATIC_DIM, PLANE_DIM, StateLayout, SystemModel, effective_dt, grow,
                                         initial_covariance, initial_state, wrap_fast)
 
@@ -525,23 +526,12 @@ class _Run:
         return fixed, plane_rows, point_plane
 
     def _gate_pose(self, obs: PoseObservation, info: dict) -> PoseObservation | None:
-        """Innovation gate on the pose information, per block: the position (orientation) block is dropped when
-        a component's |z_i - x^-_i| exceeds k sqrt(P^-_ii + sigma^2) (angles wrapped). A dropped block gets
-        zero weight (sigma = inf); info["pose_gated"] counts dropped blocks (0, 1 or 2)."""
-        lay, x, P = self.layout, self.x, self.P
-        k = self.gate_k
-        var = np.diagonal(P)
-        r_t = np.asarray(obs.t, dtype=float) - x[lay.pos]
-        r_th = wrap_fast(np.asarray(obs.theta, dtype=float) - x[lay.rot])
-        ok_t = bool(np.all(np.abs(r_t) <= k * np.sqrt(var[lay.pos] + obs.sigma_position_m**2)))
-        ok_th = bool(np.all(np.abs(r_th) <= k * np.sqrt(var[lay.rot] + obs.sigma_orientation_rad**2)))
-        info["pose_gated"] = int(not ok_t) + int(not ok_th)
-        if ok_t and ok_th:
-            return obs
-        if not ok_t and not ok_th:
-            return None
-        return PoseObservation(obs.t, obs.theta, obs.sigma_position_m if ok_t else math.inf,
-                               obs.sigma_orientation_rad if ok_th else math.inf)
+        """Innovation gate on the pose information, per block (innovation_gate.gate_pose at x^-, P^-): a dropped
+        block gets zero weight (sigma = inf); info["pose_gated"] counts dropped blocks (0, 1 or 2)."""
+        lay = self.layout
+        gated, info["pose_gated"] = gate_pose(obs, self.x[lay.pos], self.x[lay.rot], self.P[lay.pose, lay.pose],
+                                              self.gate_k)
+        return gated
 
     def _gate(self, fixed, plane_rows, point_plane, info):
         """Drop points whose innovation |h(x^-)| exceeds k sqrt(a P^- a^T + sigma^2)."""

@@ -29,6 +29,7 @@ from georef_fg.estimators.graph.builder import (TRANSLATION_RELINEARIZE_FACTOR, 
 from georef_fg.estimators.graph.factor_kernels import PIVOT_TOLERANCE, pose_euler_jacobian
 from georef_fg.estimators.graph.incremental import IncrementalRun
 from georef_fg.estimators.graph.keys import V, X, key_name
+from georef_fg.estimators.innovation_gate import gate_epoch
 
 log = logging.getLogger(__name__)
 
@@ -195,6 +196,9 @@ def run_window(epochs: Sequence[Epoch], ctx: EstimationContext, name: str,
     q_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
     recipe: dict = {"est": [], "vel": [], "pred": [], "dt": [], "epochs": []}
     assigner = ctx.assigner
+    gate_k = ctx.config.graph.innovation_gate_k
+    gated: list[int] = []
+    n_gated = 0
     t_prev = 0.0
     stage = "start"
     for k, ep in enumerate(epochs):
@@ -226,7 +230,10 @@ def run_window(epochs: Sequence[Epoch], ctx: EstimationContext, name: str,
                 p = 12
             stage = "assignment"
             cap = state_gate_cap(assigner, b.state_position_cov(est, C))   # C is None at k = 0: Sigma_xx,0
-            asg = assign_with_cap(assigner, ep.points_b, Pose(Mp[0:3, 3].copy(), th_p), P_pred[0:6, 0:6], cap)
+            pp = Pose(Mp[0:3, 3].copy(), th_p)
+            asg = assign_with_cap(assigner, ep.points_b, pp, P_pred[0:6, 0:6], cap)
+            if gate_k is not None:
+                asg, ep, n_gated = gate_epoch(asg, ep, pp, P_pred[0:6, 0:6], gate_k, use_pose)
             kinds = asg.plane_kind
             if "constraint" in kinds:
                 raise EstimationError("the fused iSAM2 window loop got a constraint facade (graph.fast_window"
@@ -284,6 +291,7 @@ def run_window(epochs: Sequence[Epoch], ctx: EstimationContext, name: str,
             recipe["epochs"].append(ep)
         out.filtered.append((t, th, Ce))
         out.iterations.append(int(n_upd))
+        gated.append(n_gated)
         if progress is not None:
             progress(1)
     state.k = len(out.records) - 1
@@ -291,6 +299,7 @@ def run_window(epochs: Sequence[Epoch], ctx: EstimationContext, name: str,
         state.M, state.v, state.C = est, vel, C
     if keep_factors:
         out._recipe = recipe
-    out.downweighted = np.zeros(len(out.records), dtype=int)
+    out.gated = gated
+    out.downweighted = np.asarray(gated, dtype=int).reshape(-1)      # no robust kernels here: the gate's drops
     out.runtime_s = time.perf_counter() - t_start
     return out

@@ -52,6 +52,7 @@ from georef_fg.estimators.graph.builder import (TRANSLATION_RELINEARIZE_FACTOR, 
 from georef_fg.estimators.graph.factor_kernels import schur_solve
 from georef_fg.estimators.graph.keys import V, X, key_name
 from georef_fg.estimators.graph.robust_weights import IncrementalCounter
+from georef_fg.estimators.innovation_gate import gate_epoch
 
 log = logging.getLogger(__name__)
 
@@ -425,7 +426,10 @@ class IncrementalRun:
     graph: gtsam.NonlinearFactorGraph | None = None          # all factors (keep_factors=True)
     values: gtsam.Values | None = None                       # filtered X, V and the planes' first values
     downweighted: np.ndarray | None = None                   # (K,) robust factors down-weighted at the output
-                                                             # estimate per epoch (graph.robust_weights)
+                                                             # estimate per epoch (graph.robust_weights) plus
+                                                             # the innovation gate's drops
+    gated: list[int] = field(default_factory=list)           # per epoch: points + pose blocks the innovation
+                                                             # gate dropped (graph.innovation_gate_k)
 
     def kept_factors(self) -> bool:
         """Whether the run kept its factors and filtered values (graph, values; a subclass may make them only
@@ -464,6 +468,7 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
     be = make_backend(kind, gcfg, lag_s)
     out = IncrementalRun(backend=be, builder=b)
     dw = IncrementalCounter(gcfg)                  # n_downweighted per epoch; a no-op without robust kernels
+    gate_k = gcfg.innovation_gate_k
 
     def planes() -> gtsam.Values:
         return be.estimate()
@@ -488,7 +493,11 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
                 g.add(b.motion_factor(k, dt))
             stage = "assignment"
             cap = state_gate_cap(ctx.assigner, b.state_position_cov(pose_prev, cov12))
-            asg = assign_with_cap(ctx.assigner, ep.points_b, pose_of(pose_p), P_pred[0:6, 0:6], cap)
+            pp = pose_of(pose_p)
+            asg = assign_with_cap(ctx.assigner, ep.points_b, pp, P_pred[0:6, 0:6], cap)
+            n_gated = 0
+            if gate_k is not None:
+                asg, ep, n_gated = gate_epoch(asg, ep, pp, P_pred[0:6, 0:6], gate_k, b.use_pose)
             ge, new_planes = b.epoch_factors(k, ep, asg, pose_p)
             g.push_back(ge)
             vals = gtsam.Values()
@@ -540,6 +549,7 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
             out.assignments.append(asg)
         out.filtered.append((t, th, C))
         out.iterations.append(n_upd)
+        out.gated.append(n_gated)
         if progress is not None:
             progress(1)
     if lag_s is not None and record_leaving and out.error is None:
@@ -553,6 +563,6 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
                                             f"{str(exc).strip()}", source=name, epoch=index, variable=var)
                 log.warning("%s", out.error)
                 break
-    out.downweighted = dw.result(len(out.records))
+    out.downweighted = dw.result(len(out.records)) + np.asarray(out.gated, dtype=int)
     out.runtime_s = time.perf_counter() - t_start
     return out
