@@ -77,6 +77,16 @@ def test_gate_points_keeps_constraint_facade_points():
     np.testing.assert_allclose(out.points_b[:, 0] - 5.0, [0.0, 0.0, 2.0])
 
 
+def test_gate_points_drops_planes_left_without_points():
+    """Plane p0 loses all its points: p1 becomes plane 0 (ids, kinds and indices consistent)."""
+    P = np.diag([0.01] * 3 + [1e-6] * 3)
+    asg = _one_plane_assignment([2.0, 2.0, 0.0, 0.1], kinds=("model", "dtm"))
+    out, n = gate_points(asg, np.zeros(3), np.zeros(3), P, 3.0)
+    assert n == 2 and out.plane_ids == ("p1",) and out.plane_kind == ("dtm",)
+    np.testing.assert_array_equal(out.plane_index, [0, 0])
+    np.testing.assert_allclose(out.points_b[:, 0] - 5.0, [0.0, 0.1])
+
+
 def test_gate_pose_blocks():
     P = np.diag([0.09] * 3 + [deg(0.5) ** 2] * 3)
     s_t, s_th = 1.0, deg(2.0)
@@ -137,6 +147,8 @@ def test_isam2_filter_with_gate_reproduces_gated_iekf(pose_obs):
     n_iekf = a.diagnostics["n_gated"] + a.diagnostics["n_pose_blocks_gated"]
     np.testing.assert_array_equal(b.diagnostics["n_downweighted"], n_iekf)
     assert np.all(a.diagnostics["n_gated"] == 8)                  # wall_e's 8 points, every epoch
+    np.testing.assert_array_equal(b.n_points, a.n_points)
+    np.testing.assert_array_equal(b.n_planes, a.n_planes)         # wall_e is not counted as used
     d = np.linalg.norm(a.positions - b.positions, axis=1)
     err = np.linalg.norm(a.positions - scene.truth_t, axis=1)
     assert np.median(d) < 0.05 * np.sqrt(np.mean(err ** 2))

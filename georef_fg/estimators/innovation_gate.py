@@ -41,9 +41,8 @@ def point_innovations(points_b: FloatArray, normals: FloatArray, offsets: FloatA
 
 def gate_points(asg: Assignment, t: FloatArray, theta: FloatArray, P_pose: FloatArray, k: float
                 ) -> tuple[Assignment, int]:
-    """The assignment without its fixed-plane points outside the gate, and how many were dropped. Planes keep
-    their indices (a plane may be left without points: the graph builder skips empty groups); constraint-facade
-    points are kept."""
+    """The assignment without its fixed-plane points outside the gate (and without the planes that leaves
+    without points), and how many points were dropped; constraint-facade points are kept."""
     n = asg.n_points
     if n == 0:
         return asg, 0
@@ -58,9 +57,14 @@ def gate_points(asg: Assignment, t: FloatArray, theta: FloatArray, P_pose: Float
     n_out = int(n - np.count_nonzero(keep))
     if n_out == 0:
         return asg, 0
+    idx = np.asarray(asg.plane_index)[keep]
+    used = np.bincount(idx, minlength=asg.n_planes) > 0
+    new_index = np.cumsum(used) - 1                         # planes left without points are dropped
+    ids = tuple(p for p, u in zip(asg.plane_ids, used) if u)
+    kinds = tuple(p for p, u in zip(asg.plane_kind, used) if u)
     return dataclasses.replace(asg, points_b=asg.points_b[keep], normals=asg.normals[keep],
-                               offsets=asg.offsets[keep], sigma_m=asg.sigma_m[keep],
-                               plane_index=np.asarray(asg.plane_index)[keep]), n_out
+                               offsets=asg.offsets[keep], sigma_m=asg.sigma_m[keep], plane_index=new_index[idx],
+                               plane_ids=ids, plane_kind=kinds), n_out
 
 
 def gate_pose(obs: PoseObservation | None, t: FloatArray, theta: FloatArray, P_pose: FloatArray, k: float
