@@ -113,7 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--estimators", type=_estimator_list, default=None,
                    help="comma-separated: lkf,iekf,isam2,smoother,fixed-lag (default: the config's list)")
     s.add_argument("--epochs", type=int, default=None)
-    s.add_argument("--config", default=None, help="TOML with an [estimation] table (for a dataset directory)")
+    s.add_argument("--config", default=None,
+                   help="TOML with an [estimation] table laid over the scenario's / dataset's settings (the keys "
+                        "it sets replace theirs), e.g. scenarios/settings/robust.toml")
     s.add_argument("--resume", action="store_true",
                    help="continue a killed run: finished estimators are kept, the LKF/IEKF continue from their "
                         "newest epoch checkpoint, the graph estimators restart")

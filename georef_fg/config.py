@@ -208,7 +208,23 @@ def parse_model(cls: type[BaseModel], data: dict[str, Any], source: str | Path) 
         raise ConfigError(format_validation_error(e), source) from None
 
 
-def load_estimation_config(path: str | Path) -> EstimationConfig:
-    """An [estimation] table (or a whole file of estimation settings) -> EstimationConfig."""
+def load_estimation_config(path: str | Path, base: EstimationConfig | None = None) -> EstimationConfig:
+    """An [estimation] table (or a whole file of estimation settings) -> EstimationConfig. With `base`, the
+    file overlays it: the keys the file sets replace base's, table by table (nested tables merged, lists and
+    values replaced); keys it does not set keep base's values, not the defaults. Misspelt keys or bad values
+    are a ConfigError naming the file."""
     data = read_toml(path)
-    return parse_model(EstimationConfig, data.get("estimation", data), path)
+    table = data.get("estimation", data)
+    if base is not None:
+        table = _merged(base.model_dump(mode="json"), table)
+    return parse_model(EstimationConfig, table, path)
+
+
+def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merged(out[key], value)
+        else:
+            out[key] = value
+    return out

@@ -175,18 +175,24 @@ def resolve_source(source: Path, out: Path, epochs: int | None, progress: bool) 
 
 
 def load_run_config(dataset: Any, scenario_path: Path | None, config_path: Path | None) -> EstimationConfig:
-    """--config file > the scenario's [estimation] table > the dataset's copied one > defaults."""
-    if config_path is not None:
-        return load_estimation_config(config_path)
+    """The scenario's [estimation] table > the dataset's copied one > defaults, with the --config file (if any)
+    laid over it: the keys the file sets replace the base's (config.load_estimation_config with base), so a
+    file of a few settings (e.g. scenarios/settings/robust.toml) changes only those."""
+    base = None
     if scenario_path is not None:
         from georef_fg.sim.config import load_scenario
 
-        return load_scenario(scenario_path).estimation
-    cfg_path = getattr(dataset, "estimation_config_path", None)
-    if cfg_path is not None and Path(cfg_path).is_file():
-        return load_estimation_config(cfg_path)
-    log.warning("no estimation settings in the dataset or on the command line: using the defaults")
-    return EstimationConfig()
+        base = load_scenario(scenario_path).estimation
+    else:
+        cfg_path = getattr(dataset, "estimation_config_path", None)
+        if cfg_path is not None and Path(cfg_path).is_file():
+            base = load_estimation_config(cfg_path)
+    if config_path is not None:
+        return load_estimation_config(config_path, base=base or EstimationConfig())
+    if base is None:
+        log.warning("no estimation settings in the dataset or on the command line: using the defaults")
+        return EstimationConfig()
+    return base
 
 
 # ------------------------------------------------------------------------------------------------- epochs
