@@ -2,10 +2,13 @@
 """The iSAM2 filter and the batch smoother against the IEKF (issue 5's accuracy Must-show), with PASS/FAIL.
 
     .venv/bin/python tools/compare_graph_iekf.py [--cases default] [--seeds 20201,1,2,3,4] \
-        [--json results/compare_graph_iekf.json] [--estimators iekf,isam2,smoother]
+        [--json results/compare_graph_iekf.json] [--estimators iekf,isam2,smoother] [--config SETTINGS.toml]
 
 Cases (default): urban_canyon_artificial for each seed of --seeds, then urban_canyon_riegl,
-urban_canyon_artificial_constraint and urban_canyon_riegl_constraint at their scenario seed. Each case runs the
+urban_canyon_artificial_constraint and urban_canyon_riegl_constraint at their scenario seed; --config lays a
+settings file over each scenario's estimation settings (as `georef-fg run --config`; e.g. the innovation gates
+iekf.innovation_gate_k = graph.innovation_gate_k, with which the iSAM2 filter makes the gated IEKF's
+decisions). Each case runs the
 full pipeline (georef_fg.pipeline.run, same models and assignment settings for every estimator; the smoother
 reuses the isam2 run's filter pass) on the simulated dataset (results/.cache). Per case and axis (east, north,
 up, 3-D; RMSE against the laser-tracker reference):
@@ -46,7 +49,9 @@ def default_cases(seeds: list[int]) -> list[tuple[str, int | None]]:
                ("urban_canyon_riegl_constraint", None)])
 
 
-def run_case(scenario: str, seed: int | None, estimators: list[str], out: Path, epochs: int | None) -> dict:
+def run_case(scenario: str, seed: int | None, estimators: list[str], out: Path, epochs: int | None,
+             config: Path | None = None) -> dict:
+    from georef_fg.config import load_estimation_config
     from georef_fg.io.dataset import load_dataset
     from georef_fg.pipeline import run, simulate_cached
     from georef_fg.sim.config import load_scenario
@@ -56,7 +61,8 @@ def run_case(scenario: str, seed: int | None, estimators: list[str], out: Path, 
     seed = sc.seed if seed is None else seed
     ds_path = simulate_cached(path, REPO / "results" / ".cache", epochs=epochs, seed=seed, progress=False)
     dataset = load_dataset(ds_path, epochs=epochs)
-    res = run(dataset, sc.estimation, estimators, out, epochs=epochs, progress=False, dataset_path=ds_path,
+    cfg = sc.estimation if config is None else load_estimation_config(config, base=sc.estimation)
+    res = run(dataset, cfg, estimators, out, epochs=epochs, progress=False, dataset_path=ds_path,
               seed=seed, source=path, degeneracy=False)
     s = res.summary["estimators"]
     case: dict = {"scenario": scenario, "seed": seed, "epochs": res.summary["preprocess"]["epochs"],
@@ -140,6 +146,8 @@ def main(argv=None) -> int:
     p.add_argument("--estimators", default="iekf,isam2,smoother")
     p.add_argument("--epochs", type=int, default=None, help="first N epochs only (quick checks)")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--config", type=Path, default=None,
+                   help="settings TOML laid over each scenario's [estimation] (as georef-fg run --config)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(name)s: %(message)s")
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -155,7 +163,7 @@ def main(argv=None) -> int:
     try:
         with tempfile.TemporaryDirectory(prefix="cmp_graph_") as tmp:
             for i, (sc, seed) in enumerate(cases):
-                c = run_case(sc, seed, names, Path(tmp) / f"case{i}", args.epochs)
+                c = run_case(sc, seed, names, Path(tmp) / f"case{i}", args.epochs, args.config)
                 out.append(c)
                 print(f"done {sc} seed {c['seed']}: " + ", ".join(
                     f"{n} {100 * e['rmse_m']['3d']:.2f} cm" for n, e in c["estimators"].items()
@@ -166,6 +174,7 @@ def main(argv=None) -> int:
     from georef_fg.pipeline import git_revision, versions
 
     result = {"cases": out, "estimators": names, "epochs": args.epochs, "git_revision": git_revision(),
+              "config": None if args.config is None else str(args.config),
               "versions": versions(),
               "tolerances": {"isam2_vs_iekf": [FILTER_REL, FILTER_ABS], "median_diff_rel": MEDIAN_DIFF_REL,
                              "smoother_vs_isam2": [SMOOTHER_REL, SMOOTHER_ABS]},
