@@ -226,3 +226,23 @@ def test_good_dataset_runs_and_has_no_nan(ds, tmp_path):
     proc = run_cli("run", str(ds), "--out", str(out), "--estimators", "lkf,iekf", "--no-report", "--quiet")
     assert proc.returncode == 0, proc.stderr
     no_nan_anywhere(out)
+
+
+def test_misspelt_key_in_the_config_overlay_names_key_and_file(ds, tmp_path):
+    over = tmp_path / "over.toml"
+    over.write_text("[estimation.graph]\nrobust_kernell = \"huber\"\n")
+    proc = run_lkf(ds, tmp_path / "out", "--config", str(over))
+    assert_one_line_error(proc, "over.toml", "robust_kernell: unknown key")
+
+
+def test_config_overlay_changes_only_its_keys(ds, tmp_path):
+    """`run --config` lays the file over the dataset's estimation.toml: its key replaces, the rest stays."""
+    edit(ds / "estimation.toml", "sigma_ls_model_m = 0.2", "sigma_ls_model_m = 0.25")
+    over = tmp_path / "over.toml"
+    over.write_text("[estimation.measurement]\nsigma_position_m = 2.0\n")
+    out = tmp_path / "out"
+    proc = run_lkf(ds, out, "--config", str(over))
+    assert proc.returncode == 0, proc.stderr
+    cfg = json.loads((out / "summary.json").read_text())["config"]["estimation"]
+    assert cfg["measurement"]["sigma_position_m"] == 2.0            # the overlay's
+    assert cfg["measurement"]["sigma_ls_model_m"] == 0.25           # the dataset's, not the default 0.2
