@@ -124,6 +124,10 @@ class IEKFConfig(_Frozen):
     max_iterations: int = Field(10, ge=1)
     tolerance: float = Field(1e-4, gt=0)
     innovation_gate_k: float | None = Field(None, gt=0)
+    # how the gate tests a pose-information block (estimators.innovation_gate.gate_pose): "components" (each
+    # component within k sigma) or "chi2" (the block's normalised innovation squared within the chi-square
+    # quantile of the k-sigma probability, 3 dof)
+    pose_gate: Literal["components", "chi2"] = "components"
 
 
 class GraphConfig(_Frozen):
@@ -140,6 +144,7 @@ class GraphConfig(_Frozen):
     # innovation gate of the incremental loops (iSAM2 filter, fixed-lag smoother) at the prediction, the IEKF's
     # rule (estimators.innovation_gate); None = off
     innovation_gate_k: float | None = Field(None, gt=0)
+    pose_gate: Literal["components", "chi2"] = "components"       # as IEKFConfig.pose_gate
     smoother_max_rounds: int = Field(3, ge=1)
     smoother_assignment_change: float = Field(0.01, gt=0)
     fixed_lag_s: float = Field(1.0, gt=0)

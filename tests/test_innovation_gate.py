@@ -11,7 +11,8 @@ import pytest
 from georef_fg.config import deg
 from georef_fg.conventions import Plane, Pose, euler_to_matrix
 from georef_fg.estimators.base import Assignment, Epoch, PoseObservation
-from georef_fg.estimators.innovation_gate import gate_epoch, gate_points, gate_pose, point_innovations
+from georef_fg.estimators.innovation_gate import (chi2_threshold, gate_epoch, gate_points, gate_pose,
+                                                  point_innovations)
 from georef_fg.estimators.isam2_filter import ISAM2Filter
 from test_graph_synthetic import BOX_PLANES, make_config, make_ctx, make_scene
 
@@ -106,6 +107,39 @@ def test_gate_pose_blocks():
     assert gate_pose(None, t0, th0, P, 3.0) == (None, 0)
 
 
+def test_chi2_threshold_is_the_k_sigma_probability():
+    assert chi2_threshold(3.0) == pytest.approx(14.1564, abs=1e-3)
+    assert chi2_threshold(1.0, dof=1) == pytest.approx(1.0, rel=1e-9)      # P(|N| <= 1) = P(chi2_1 <= 1)
+    assert chi2_threshold(2.0, dof=1) == pytest.approx(4.0, rel=1e-9)
+
+
+def test_gate_pose_chi2_rule_closed_form():
+    """S = P_bb + sigma^2 I = 1.09 I: one component 3.5 m off passes chi2 (3.5^2 / 1.09 = 11.2 <= 14.16) but not
+    the component rule (bound 3 sqrt(1.09) = 3.13); 2.5 m on every axis passes the component rule but not chi2
+    (18.75 / 1.09 = 17.2). With a correlated P the statistic uses the full inverse."""
+    P = np.diag([0.09] * 3 + [1e-6] * 3)
+    t0, th0 = np.zeros(3), np.zeros(3)
+    one = PoseObservation(np.array([3.5, 0.0, 0.0]), th0, 1.0, 0.01)
+    assert gate_pose(one, t0, th0, P, 3.0, "chi2") == (one, 0)
+    assert gate_pose(one, t0, th0, P, 3.0, "components")[1] == 1
+    every = PoseObservation(np.full(3, 2.5), th0, 1.0, 0.01)
+    g, n = gate_pose(every, t0, th0, P, 3.0, "chi2")
+    assert n == 1 and math.isinf(g.sigma_position_m)
+    assert gate_pose(every, t0, th0, P, 3.0, "components") == (every, 0)
+    Pc = P.copy()
+    Pc[0:3, 0:3] = [[4.0, 3.9, 0.0], [3.9, 4.0, 0.0], [0.0, 0.0, 0.09]]   # east and north strongly correlated
+    along = PoseObservation(np.array([6.0, 6.0, 0.0]), th0, 1.0, 0.01)     # along the correlation: small NIS
+    across = PoseObservation(np.array([3.0, -3.0, 0.0]), th0, 1.0, 0.01)   # across it: large NIS
+    S = Pc[0:3, 0:3] + np.eye(3)
+    for obs in (along, across):
+        nis = obs.t @ np.linalg.inv(S) @ obs.t
+        assert (gate_pose(obs, t0, th0, Pc, 3.0, "chi2")[1] == 0) == (nis <= chi2_threshold(3.0))
+    assert gate_pose(along, t0, th0, Pc, 3.0, "chi2")[1] == 0
+    assert gate_pose(across, t0, th0, Pc, 3.0, "chi2")[1] == 1
+    with pytest.raises(ValueError):
+        gate_pose(one, t0, th0, P, 3.0, "mahalanobis")
+
+
 def test_gate_epoch_replaces_pose_information_only_when_used():
     P = np.diag([0.01] * 3 + [1e-6] * 3)
     asg = _one_plane_assignment([0.0, 2.0])
@@ -129,8 +163,9 @@ def _offset_facade_scene(offset_m: float, pose_obs):
     return scene
 
 
-@pytest.mark.parametrize("pose_obs", [None, (0.3, 0.01)])
-def test_isam2_filter_with_gate_reproduces_gated_iekf(pose_obs):
+@pytest.mark.parametrize("pose_obs, rule", [(None, "components"), ((0.3, 0.01), "components"),
+                                           ((0.3, 0.01), "chi2")])
+def test_isam2_filter_with_gate_reproduces_gated_iekf(pose_obs, rule):
     """A facade 2 m off in the model: both filters gate its points in every epoch (2 m > 3 sigma of the
     prediction from epoch 0 on: Sigma_xx,0 0.5 m), with the same per-epoch counts, and agree as the ungated
     filters do (tests/test_isam2_vs_iekf.py); the gated estimate stays at the truth, the ungated one does not."""
@@ -138,8 +173,12 @@ def test_isam2_filter_with_gate_reproduces_gated_iekf(pose_obs):
     from georef_fg.estimators.iekf import IEKF
 
     scene = _offset_facade_scene(2.0, pose_obs)
-    cfg = make_config(innovation_gate_k=3.0)
-    cfg = cfg.model_copy(update={"iekf": IEKFConfig(innovation_gate_k=3.0)})
+    if pose_obs is not None:                  # a 5 m pose outlier burst in epochs 10-12: both gates drop it
+        from dataclasses import replace
+        scene.epochs[10:13] = [replace(e, pose_obs=replace(e.pose_obs, t=e.pose_obs.t + [5.0, 0.0, 0.0]))
+                               for e in scene.epochs[10:13]]
+    cfg = make_config(innovation_gate_k=3.0, pose_gate=rule)
+    cfg = cfg.model_copy(update={"iekf": IEKFConfig(innovation_gate_k=3.0, pose_gate=rule)})
     ctx = make_ctx(scene, cfg, t0=scene.truth_t[0] + 0.1)
     a = IEKF().run(scene.epochs, ctx)
     b = ISAM2Filter(smoothed=False).run(scene.epochs, ctx)
@@ -147,6 +186,8 @@ def test_isam2_filter_with_gate_reproduces_gated_iekf(pose_obs):
     n_iekf = a.diagnostics["n_gated"] + a.diagnostics["n_pose_blocks_gated"]
     np.testing.assert_array_equal(b.diagnostics["n_downweighted"], n_iekf)
     assert np.all(a.diagnostics["n_gated"] == 8)                  # wall_e's 8 points, every epoch
+    if pose_obs is not None:
+        assert np.all(a.diagnostics["n_pose_blocks_gated"][10:13] >= 1)
     np.testing.assert_array_equal(b.n_points, a.n_points)
     np.testing.assert_array_equal(b.n_planes, a.n_planes)         # wall_e is not counted as used
     d = np.linalg.norm(a.positions - b.positions, axis=1)

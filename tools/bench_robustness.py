@@ -59,12 +59,13 @@ FAULTED = (("faulted", "fault"), ("oracle", "oracle"), ("faulted_facade", "fault
 
 
 def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True, temporal: bool = True,
-                  graph_gate: bool = False):
+                  graph_gate: bool = False, pose_gate: str = "components"):
     """The "kernels" (gates=False), "robust", "robust-epoch" (temporal=False) or "robust-gated" (graph_gate=True)
-    settings of the module docstring."""
+    settings of the module docstring; pose_gate: the innovation gate's pose rule (iekf and graph)."""
     graph = cfg.graph.model_copy(update={"robust_kernel": kernel, "robust_pose_prior": True,
-                                         "innovation_gate_k": gate_k if graph_gate else None})
-    iekf = cfg.iekf.model_copy(update={"innovation_gate_k": gate_k})
+                                         "innovation_gate_k": gate_k if graph_gate else None,
+                                         "pose_gate": pose_gate})
+    iekf = cfg.iekf.model_copy(update={"innovation_gate_k": gate_k, "pose_gate": pose_gate})
     upd = {"graph": graph, "iekf": iekf}
     if gates:
         upd["assignment"] = cfg.assignment.model_copy(update={"occluder_test": True, "facade_consensus": True,
@@ -101,7 +102,7 @@ def without_clutter(faulted, clean):
 
 def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str, out_root: Path,
           seeds: list[int] | None = None, datasets: list[str] | None = None,
-          setting_names: list[str] | None = None) -> dict:
+          setting_names: list[str] | None = None, pose_gate: str = "components") -> dict:
     """All runs; seeds None: each scenario's own seed (20201); datasets / setting_names None: all."""
     import numpy as np
 
@@ -118,10 +119,12 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
     sc0 = load_scenario(SCENARIOS["clean"])
     seeds = list(seeds) if seeds else [sc0.seed]
     all_settings = {"non-robust": sc0.estimation,
-                    "kernels": robust_config(sc0.estimation, gate_k, kernel, gates=False),
-                    "robust": robust_config(sc0.estimation, gate_k, kernel),
-                    "robust-epoch": robust_config(sc0.estimation, gate_k, kernel, temporal=False),
-                    "robust-gated": robust_config(sc0.estimation, gate_k, kernel, graph_gate=True)}
+                    "kernels": robust_config(sc0.estimation, gate_k, kernel, gates=False, pose_gate=pose_gate),
+                    "robust": robust_config(sc0.estimation, gate_k, kernel, pose_gate=pose_gate),
+                    "robust-epoch": robust_config(sc0.estimation, gate_k, kernel, temporal=False,
+                                                  pose_gate=pose_gate),
+                    "robust-gated": robust_config(sc0.estimation, gate_k, kernel, graph_gate=True,
+                                                  pose_gate=pose_gate)}
     settings = {k: v for k, v in all_settings.items()
                 if (setting_names is None and k not in ("robust-epoch", "robust-gated"))
                 or (setting_names and k in setting_names)}
@@ -188,6 +191,7 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
                     row["burst_max_dev_after_start_m"] = float(dev[after].max()) if after.any() else None
                 table.append(row)
     return {"epochs": epochs, "estimators": estimators, "gate_k": gate_k, "robust_kernel": kernel,
+            "pose_gate": pose_gate,
             "seeds": seeds, "clutter": clutter,
             "git_revision": git_revision(), "scenarios": {k: str(v) for k, v in SCENARIOS.items()},
             "burst": burst.model_dump(mode="json"),
@@ -244,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--estimators", default="smoother,iekf,isam2")
     ap.add_argument("--gate-k", type=float, default=3.0, help="innovation gate k (IEKF; graph loops with robust-gated)")
     ap.add_argument("--kernel", default="huber", choices=("huber", "cauchy"))
+    ap.add_argument("--pose-gate", default="components", choices=("components", "chi2"),
+                    help="the innovation gate's pose-information rule (iekf.pose_gate, graph.pose_gate)")
     ap.add_argument("--faulted", type=Path, default=None, help="another scenario for 'fault' (default: above)")
     ap.add_argument("--json", type=Path, default=REPO / "results" / "bench_robustness.json")
     ap.add_argument("--out", type=Path, default=None, help="results directories (default: a temporary folder)")
@@ -253,7 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         SCENARIOS["faulted"] = a.faulted.resolve()
     kw = {"seeds": [int(v) for v in a.seeds.split(",") if v.strip()] or None,
           "datasets": [v.strip() for v in a.datasets.split(",") if v.strip()] or None,
-          "setting_names": [v.strip() for v in a.settings.split(",") if v.strip()] or None}
+          "setting_names": [v.strip() for v in a.settings.split(",") if v.strip()] or None,
+          "pose_gate": a.pose_gate}
     epochs = a.epochs or None
     if a.out is None:
         with tempfile.TemporaryDirectory(prefix="bench_robustness_") as tmp:

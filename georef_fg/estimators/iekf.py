@@ -376,6 +376,9 @@ class _Run:
         self.max_iter = cfg.iekf.max_iterations
         self.tol = cfg.iekf.tolerance
         self.gate_k = cfg.iekf.innovation_gate_k
+        self.pose_gate_rule = cfg.iekf.pose_gate
+        if self.gate_k is not None and self.pose_gate_rule != "components":
+            self.fused = False          # the fused kernel has the "components" pose gate only: the numpy path
         self.constraint_ids = set(cfg.constraints.facades)
         self.method = cfg.constraints.method
         self.cons = self._make_constraints(ctx)
@@ -530,7 +533,7 @@ class _Run:
         block gets zero weight (sigma = inf); info["pose_gated"] counts dropped blocks (0, 1 or 2)."""
         lay = self.layout
         gated, info["pose_gated"] = gate_pose(obs, self.x[lay.pos], self.x[lay.rot], self.P[lay.pose, lay.pose],
-                                              self.gate_k)
+                                              self.gate_k, self.pose_gate_rule)
         return gated
 
     def _gate(self, fixed, plane_rows, point_plane, info):

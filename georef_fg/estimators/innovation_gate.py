@@ -5,8 +5,11 @@ georef_fg.conventions) and the pose block P^- (6x6, m^2 / rad^2) of its covarian
 
 - point i on a fixed (model or DTM) plane is dropped when |h_i(x^-)| > k sqrt(A_i P^- A_i^T + sigma_i^2), with
   h_i = n_i^T (t + R p_b,i) - d_i (m) and A_i = dh_i/d[t, theta] (estimators.iekf.point_plane_rows);
-- the pose information is gated per block: the position (orientation) block is dropped when a component's
-  |z_j - x^-_j| > k sqrt(P^-_jj + sigma_j^2) (angles wrapped); a dropped block gets sigma = inf (zero weight).
+- the pose information is gated per block (position, orientation; angles wrapped), rule "components": the block
+  is dropped when a component's |z_j - x^-_j| > k sqrt(P^-_jj + sigma^2); rule "chi2": when its normalised
+  innovation squared r^T (P^-_bb + sigma^2 I)^-1 r exceeds the chi-square quantile (3 dof) of the probability
+  that |N(0,1)| <= k (k = 3: 14.16), the textbook NIS gate, which uses the block's correlations and does not drop
+  a block for one large component of a poorly known axis; a dropped block gets sigma = inf (zero weight).
 
 The IEKF (iekf.innovation_gate_k) applies it in its numpy reference path and, with the same decisions, in its
 fused numba kernel (iekf_kernels.fixed_epoch); the iSAM2 filter and the fixed-lag smoother
@@ -17,6 +20,7 @@ gates them with its plane rows; the graph leaves them to the robust kernel of th
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -67,17 +71,34 @@ def gate_points(asg: Assignment, t: FloatArray, theta: FloatArray, P_pose: Float
                                plane_ids=ids, plane_kind=kinds), n_out
 
 
-def gate_pose(obs: PoseObservation | None, t: FloatArray, theta: FloatArray, P_pose: FloatArray, k: float
-              ) -> tuple[PoseObservation | None, int]:
+@functools.lru_cache(maxsize=16)
+def chi2_threshold(k: float, dof: int = 3) -> float:
+    """The chi-square quantile (dof) of the probability P(|N(0,1)| <= k): the NIS bound equivalent to k sigma."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(math.erf(k / math.sqrt(2.0)), dof))
+
+
+def _block_ok(r: FloatArray, P_bb: FloatArray, sigma: float, k: float, rule: str) -> bool:
+    if rule == "chi2":
+        S = P_bb + sigma ** 2 * np.eye(3)
+        return bool(r @ np.linalg.solve(S, r) <= chi2_threshold(float(k)))
+    return bool(np.all(np.abs(r) <= k * np.sqrt(np.diagonal(P_bb) + sigma ** 2)))
+
+
+def gate_pose(obs: PoseObservation | None, t: FloatArray, theta: FloatArray, P_pose: FloatArray, k: float,
+              rule: str = "components") -> tuple[PoseObservation | None, int]:
     """(the gated pose information, dropped blocks 0-2): None when both blocks are dropped, a block with
-    sigma = inf when one is."""
+    sigma = inf when one is. rule: "components" or "chi2" (module docstring)."""
     if obs is None:
         return None, 0
-    var = np.diagonal(np.asarray(P_pose, dtype=float))
+    if rule not in ("components", "chi2"):
+        raise ValueError(f"unknown pose gate rule {rule!r}")
+    P = np.asarray(P_pose, dtype=float)
     r_t = np.asarray(obs.t, dtype=float) - np.asarray(t, dtype=float)
     r_th = wrap_fast(np.asarray(obs.theta, dtype=float) - np.asarray(theta, dtype=float))
-    ok_t = bool(np.all(np.abs(r_t) <= k * np.sqrt(var[0:3] + obs.sigma_position_m ** 2)))
-    ok_th = bool(np.all(np.abs(r_th) <= k * np.sqrt(var[3:6] + obs.sigma_orientation_rad ** 2)))
+    ok_t = _block_ok(r_t, P[0:3, 0:3], obs.sigma_position_m, k, rule)
+    ok_th = _block_ok(r_th, P[3:6, 3:6], obs.sigma_orientation_rad, k, rule)
     n_out = int(not ok_t) + int(not ok_th)
     if n_out == 0:
         return obs, 0
@@ -87,14 +108,14 @@ def gate_pose(obs: PoseObservation | None, t: FloatArray, theta: FloatArray, P_p
                            obs.sigma_orientation_rad if ok_th else math.inf), 1
 
 
-def gate_epoch(asg: Assignment, epoch: Epoch, pose: Pose, P_pose: FloatArray, k: float, use_pose: bool = True
-               ) -> tuple[Assignment, Epoch, int]:
+def gate_epoch(asg: Assignment, epoch: Epoch, pose: Pose, P_pose: FloatArray, k: float, use_pose: bool = True,
+               pose_rule: str = "components") -> tuple[Assignment, Epoch, int]:
     """Both gates for one epoch of a graph loop at the predicted pose: (assignment, the epoch with its gated pose
     information, points + pose blocks dropped). use_pose False: the pose information is not used, not gated."""
     asg, n_points = gate_points(asg, pose.t, pose.theta, P_pose, k)
     if not use_pose or epoch.pose_obs is None:
         return asg, epoch, n_points
-    obs, n_blocks = gate_pose(epoch.pose_obs, pose.t, pose.theta, P_pose, k)
+    obs, n_blocks = gate_pose(epoch.pose_obs, pose.t, pose.theta, P_pose, k, pose_rule)
     if n_blocks:
         epoch = dataclasses.replace(epoch, pose_obs=obs)
     return asg, epoch, n_points + n_blocks

@@ -197,6 +197,7 @@ def run_window(epochs: Sequence[Epoch], ctx: EstimationContext, name: str,
     recipe: dict = {"est": [], "vel": [], "pred": [], "dt": [], "epochs": []}
     assigner = ctx.assigner
     gate_k = ctx.config.graph.innovation_gate_k
+    pose_rule = ctx.config.graph.pose_gate
     gated: list[int] = []
     n_gated = 0
     t_prev = 0.0
@@ -233,7 +234,7 @@ def run_window(epochs: Sequence[Epoch], ctx: EstimationContext, name: str,
             pp = Pose(Mp[0:3, 3].copy(), th_p)
             asg = assign_with_cap(assigner, ep.points_b, pp, P_pred[0:6, 0:6], cap)
             if gate_k is not None:
-                asg, ep, n_gated = gate_epoch(asg, ep, pp, P_pred[0:6, 0:6], gate_k, use_pose)
+                asg, ep, n_gated = gate_epoch(asg, ep, pp, P_pred[0:6, 0:6], gate_k, use_pose, pose_rule)
             kinds = asg.plane_kind
             if "constraint" in kinds:
                 raise EstimationError("the fused iSAM2 window loop got a constraint facade (graph.fast_window"

@@ -497,7 +497,8 @@ def run_incremental(epochs: Sequence[Epoch], ctx: EstimationContext, lag_s: floa
             asg = assign_with_cap(ctx.assigner, ep.points_b, pp, P_pred[0:6, 0:6], cap)
             n_gated = 0
             if gate_k is not None:
-                asg, ep, n_gated = gate_epoch(asg, ep, pp, P_pred[0:6, 0:6], gate_k, b.use_pose)
+                asg, ep, n_gated = gate_epoch(asg, ep, pp, P_pred[0:6, 0:6], gate_k, b.use_pose,
+                                              gcfg.pose_gate)
             ge, new_planes = b.epoch_factors(k, ep, asg, pose_p)
             g.push_back(ge)
             vals = gtsam.Values()
