@@ -69,6 +69,19 @@ class Assignment:
     def n_planes(self) -> int:
         return len(self.plane_ids)
 
+    def keep_points(self, rows: np.ndarray, count_rejected: bool = True) -> "Assignment":
+        """The assignment with only the points `rows` ((M,) bool) and only the planes that keep a point (in
+        their order, plane_index renumbered); count_rejected: the dropped points are added to n_rejected."""
+        rows = np.asarray(rows, dtype=bool)
+        idx = np.asarray(self.plane_index)[rows]
+        used = np.bincount(idx, minlength=self.n_planes) > 0
+        n_out = self.n_points - int(np.count_nonzero(rows))
+        return Assignment(points_b=self.points_b[rows], normals=self.normals[rows], offsets=self.offsets[rows],
+                          sigma_m=self.sigma_m[rows], plane_index=(np.cumsum(used) - 1)[idx].astype(np.int64),
+                          plane_ids=tuple(p for p, u in zip(self.plane_ids, used) if u),
+                          plane_kind=tuple(k for k, u in zip(self.plane_kind, used) if u),
+                          n_rejected=int(self.n_rejected + (n_out if count_rejected else 0)))
+
     @staticmethod
     def empty() -> "Assignment":
         return Assignment(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),

@@ -61,14 +61,7 @@ def gate_points(asg: Assignment, t: FloatArray, theta: FloatArray, P_pose: Float
     n_out = int(n - np.count_nonzero(keep))
     if n_out == 0:
         return asg, 0
-    idx = np.asarray(asg.plane_index)[keep]
-    used = np.bincount(idx, minlength=asg.n_planes) > 0
-    new_index = np.cumsum(used) - 1                         # planes left without points are dropped
-    ids = tuple(p for p, u in zip(asg.plane_ids, used) if u)
-    kinds = tuple(p for p, u in zip(asg.plane_kind, used) if u)
-    return dataclasses.replace(asg, points_b=asg.points_b[keep], normals=asg.normals[keep],
-                               offsets=asg.offsets[keep], sigma_m=asg.sigma_m[keep], plane_index=new_index[idx],
-                               plane_ids=ids, plane_kind=kinds), n_out
+    return asg.keep_points(keep, count_rejected=False), n_out      # gated points are counted apart
 
 
 @functools.lru_cache(maxsize=16)

@@ -295,13 +295,7 @@ def select_planes(asg: Assignment, keep: np.ndarray) -> Assignment:
     """The assignment with only the planes `keep` (n_planes,) bool; dropped points count as rejected."""
     if keep.all():
         return asg
-    rows = keep[asg.plane_index]
-    new_index = np.cumsum(keep) - 1
-    ids = tuple(p for p, k in zip(asg.plane_ids, keep) if k)
-    kinds = tuple(p for p, k in zip(asg.plane_kind, keep) if k)
-    return Assignment(points_b=asg.points_b[rows], normals=asg.normals[rows], offsets=asg.offsets[rows],
-                      sigma_m=asg.sigma_m[rows], plane_index=new_index[asg.plane_index[rows]].astype(np.int64),
-                      plane_ids=ids, plane_kind=kinds, n_rejected=int(asg.n_rejected + (~rows).sum()))
+    return asg.keep_points(keep[asg.plane_index])
 
 
 class ConsensusAssigner:

@@ -86,15 +86,13 @@ def _hidden(ray_w: FloatArray, origin_w: FloatArray, normals: FloatArray, offset
     return out
 
 
-def _support(plane_index: np.ndarray, hidden: np.ndarray, min_points: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray, int]:
-    """keep (M,) bool, big (n_planes,) bool: planes that keep >= min_points (n_planes,) of their visible points,
-    and the number of visible points of the others."""
+def _support(plane_index: np.ndarray, hidden: np.ndarray, min_points: np.ndarray) -> tuple[np.ndarray, int]:
+    """keep (M,) bool: the visible points of the planes that keep >= min_points (n_planes,) of them, and the
+    number of visible points of the others."""
     keep = ~hidden
     counts = np.bincount(plane_index[keep], minlength=min_points.size)
-    big = counts >= min_points
-    small = keep & ~big[plane_index]
-    return keep & ~small, big, int(np.count_nonzero(small))
+    small = keep & ~(counts >= min_points)[plane_index]
+    return keep & ~small, int(np.count_nonzero(small))
 
 
 # -- numba kernels (the same arithmetic, one pass each) -------------------------------------------------------
@@ -210,14 +208,8 @@ class LineOfSight:
             return asg, 0, 0
         min_points = np.array([self.min_dtm_points if k == "dtm" else self.min_model_points
                                for k in asg.plane_kind], dtype=np.int64)
-        keep, big, n_small = _support(asg.plane_index, hidden, min_points)
-        new_index = np.cumsum(big) - 1
-        out = Assignment(points_b=asg.points_b[keep], normals=asg.normals[keep], offsets=asg.offsets[keep],
-                         sigma_m=asg.sigma_m[keep], plane_index=new_index[asg.plane_index[keep]].astype(np.int64),
-                         plane_ids=tuple(p for p, b in zip(asg.plane_ids, big) if b),
-                         plane_kind=tuple(k for k, b in zip(asg.plane_kind, big) if b),
-                         n_rejected=int(asg.n_rejected + M - np.count_nonzero(keep)))
-        return out, n_hidden, n_small
+        keep, n_small = _support(asg.plane_index, hidden, min_points)
+        return asg.keep_points(keep), n_hidden, n_small      # the planes kept are those of >= their minimum
 
     def _hidden_kernels(self, parts: tuple, points_b: FloatArray, R: FloatArray, t: FloatArray,
                         normals: FloatArray, offsets: FloatArray) -> np.ndarray:
