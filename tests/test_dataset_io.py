@@ -203,3 +203,51 @@ def test_epoch_file_and_matrix_calibration_variants(canyon, tmp_path):
     with pytest.raises(DataError) as ei:
         load_dataset(c)
     assert ei.value.source == str(c / "epochs.csv")
+
+
+def _epoch_sets(ds):
+    """Per epoch: the points (scanner frame) with their scanner id, rows sorted (order-free comparison)."""
+    out = []
+    for e in ds.iter_epochs(with_gps_time=True):
+        a = np.column_stack([e.scanner_id, e.gps_time, e.points_s])
+        out.append(a[np.lexsort(a.T[::-1])])
+    return out
+
+
+def test_scanners_sharing_one_file_read_once(canyon, tmp_path):
+    """One LAZ of both scanners (point_source_id = scanner id), listed by both [[scanners]]: the same epochs as
+    the split files -- every point once, not once per scanner that lists the file."""
+    from georef_fg.io.scans import read_scan, write_scan_laz
+
+    c = _copy(canyon[0], tmp_path)
+    parts = [read_scan(c / "scans" / f"{n}.laz", require_gps_time=True) for n in ("riegl_left", "riegl_right")]
+    t = np.concatenate([p.gps_time for p in parts])
+    o = np.argsort(t, kind="stable")
+    write_scan_laz(c / "scans" / "both.laz", np.concatenate([p.points for p in parts])[o], gps_time=t[o],
+                   scanner_id=np.concatenate([p.scanner_id for p in parts])[o])
+    p = c / "dataset.toml"
+    text = p.read_text().replace('"scans/riegl_left.laz"', '"scans/both.laz"').replace(
+        '"scans/riegl_right.laz"', '"scans/both.laz"')
+    p.write_text(text)
+    ref, got = _epoch_sets(load_dataset(canyon[0])), _epoch_sets(load_dataset(c))
+    assert len(got) == len(ref) == EPOCHS
+    assert sum(len(a) for a in got) == sum(len(a) for a in ref) > 0
+    for a, b in zip(got, ref):
+        np.testing.assert_allclose(a, b, atol=2e-4)          # LAZ scale 1e-4 m
+
+
+def test_shared_file_without_scanner_ids_is_an_error(canyon, tmp_path):
+    """A shared PLY whose points carry no scanner id: which scanner measured them is unknown -> named error."""
+    from georef_fg.io.scans import write_scan_ply
+
+    c = _copy(canyon[0], tmp_path)
+    ds0 = load_dataset(c)
+    t0 = float(ds0.epoch_times_s[0])
+    write_scan_ply(c / "scans" / "both.ply", np.random.default_rng(3).normal(size=(40, 3)) + [10.0, 0, 0],
+                   gps_time=np.linspace(t0, t0 + 0.05, 40))
+    p = c / "dataset.toml"
+    p.write_text(p.read_text().replace('"scans/riegl_left.laz"', '"scans/both.ply"').replace(
+        '"scans/riegl_right.laz"', '"scans/both.ply"'))
+    with pytest.raises(DataError) as ei:
+        list(load_dataset(c).iter_epochs())
+    assert ei.value.source.endswith("both.ply") and "scanner id" in ei.value.message

@@ -86,6 +86,21 @@ def test_unknown_key_names_key_and_file(tmp_path):
     assert "lenght_m" in str(ei.value) and ei.value.source == str(p)
 
 
+@pytest.mark.parametrize("bad", ['"riegl_left"', '"scans/left"'])
+def test_scanner_names_must_make_distinct_files(tmp_path, bad):
+    """Each scanner writes scans/<name>.laz: a second scanner of the same name would write into the first's
+    file (a broken LAZ, found only when read) -> an error naming the key and the scenario file, before
+    anything is simulated."""
+    text = (SCEN / "urban_canyon_riegl.toml").read_text().replace('name = "riegl_right"', f"name = {bad}")
+    assert text != (SCEN / "urban_canyon_riegl.toml").read_text()
+    p = tmp_path / "dup.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as ei:
+        load_scenario(p)
+    assert "scanners" in str(ei.value) and ei.value.source == str(p)
+    assert ("unique" if bad == '"riegl_left"' else "file name") in str(ei.value)
+
+
 def test_not_a_scenario(tmp_path):
     p = tmp_path / "x.toml"
     p.write_text("name = 'x'\nseed = 1\n")

@@ -99,6 +99,15 @@ class Dataset:
     def n_epochs(self) -> int:
         return int(len(self.epoch_times_s))
 
+    def _scan_files(self) -> list[tuple[Path, int | None]]:
+        """The distinct scan files, each with the scanner id of points that carry none (None: the file is
+        listed by several scanners, so its points must carry their scanner id). A file that several scanners
+        list (one file of all scanners, point_source_id = scanner id) is read once, not once per scanner."""
+        files: dict[Path, list[int]] = {}
+        for sc in self.scanners:
+            files.setdefault((self.root / sc.file).resolve(), []).append(sc.id)
+        return [(path, ids[0] if len(ids) == 1 else None) for path, ids in files.items()]
+
     def iter_epochs(self, epochs: int | None = None, chunk_size: int = 200_000,
                     with_gps_time: bool = False) -> Iterator[RawEpoch]:
         """Stream the epochs (the first `epochs` of them) from the scan files; memory: one chunk per scanner.
@@ -113,7 +122,7 @@ class Dataset:
         dt = (1.0 / self.rate_hz) if self.rate_hz else (float(np.median(np.diff(self.epoch_times_s)))
                                                        if self.n_epochs > 1 else 1.0)
         t_end = float(times[-1] + dt) if K == self.n_epochs else float(self.epoch_times_s[K])
-        streams = [_epoch_stream(self.root / sc.file, sc.id, times, t_end, chunk_size) for sc in self.scanners]
+        streams = [_epoch_stream(path, sid, times, t_end, chunk_size) for path, sid in self._scan_files()]
         pending: list[tuple[int, Any] | None] = [next(s, None) for s in streams]
         for k in range(K):
             parts_p, parts_s, parts_t = [], [], []
@@ -134,9 +143,11 @@ class Dataset:
             s.close()
 
 
-def _epoch_stream(path: Path, sid_default: int, times: FloatArray, t_end: float, chunk_size: int
+def _epoch_stream(path: Path, sid_default: int | None, times: FloatArray, t_end: float, chunk_size: int
                   ) -> Iterator[tuple[int, tuple[FloatArray, np.ndarray, FloatArray]]]:
-    """(epoch index, (points, scanner ids, times)) per epoch that has points, in epoch order."""
+    """(epoch index, (points, scanner ids, times)) per epoch that has points, in epoch order. sid_default:
+    the scanner id of points without one (None: the file is shared by several scanners, its points must
+    carry their id)."""
     from georef_fg.io.scans import iter_scan_chunks
 
     last_t = -np.inf
@@ -150,6 +161,9 @@ def _epoch_stream(path: Path, sid_default: int, times: FloatArray, t_end: float,
         last_t = float(t[-1])
         if t[0] >= t_end:
             return
+        if chunk.scanner_id is None and sid_default is None:
+            raise DataError("the file is listed by several [[scanners]] but its points carry no scanner id "
+                            "(LAS point_source_id / PLY scanner_id): which scanner measured them is unknown", path)
         sid = chunk.scanner_id if chunk.scanner_id is not None else np.full(len(t), sid_default)
         k = np.searchsorted(times, t, side="right") - 1
         keep = (k >= 0) & (t < t_end)

@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from georef_fg.config import EstimationConfig, parse_model, read_toml
 from georef_fg.errors import ConfigError
@@ -342,6 +342,19 @@ class SimulationConfig(_Frozen):
     poses: PosesConfig = PosesConfig()
     faults: FaultsConfig = FaultsConfig()
     laz_scale_m: float = Field(1e-4, gt=0)
+
+    @field_validator("scanners")
+    @classmethod
+    def _unique_scanner_names(cls, v: tuple[ScannerConfig, ...]) -> tuple[ScannerConfig, ...]:
+        """Each scanner writes scans/<name>.laz: two scanners of one name would write into one file."""
+        names = [s.name for s in v]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"scanner names must be unique (each writes scans/<name>.laz): {', '.join(dup)}")
+        for n in names:
+            if not n or n != n.strip() or any(c in n for c in '/\\:*?"<>|'):
+                raise ValueError(f"scanner name {n!r} is not usable as a file name")
+        return v
 
 
 class ScenarioConfig(_Frozen):
