@@ -145,6 +145,10 @@ class GraphConfig(_Frozen):
     # rule (estimators.innovation_gate); None = off
     innovation_gate_k: float | None = Field(None, gt=0)
     pose_gate: Literal["components", "chi2"] = "components"       # as IEKFConfig.pose_gate
+    # LoD-2 model planes as variables (issue 4, decisions #31): each model facade a plane with a prior at its
+    # model plane (offset sigma m, normal sigma deg) instead of a fixed plane; None = fixed (the thesis's model)
+    model_plane_sigma_m: float | None = Field(None, gt=0)
+    model_plane_sigma_normal_deg: float = Field(0.001, gt=0)
     smoother_max_rounds: int = Field(3, ge=1)
     smoother_assignment_change: float = Field(0.01, gt=0)
     fixed_lag_s: float = Field(1.0, gt=0)

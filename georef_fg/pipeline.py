@@ -13,6 +13,7 @@ import hashlib
 import importlib.metadata
 import json
 import logging
+import math
 import shutil
 import subprocess
 import sys
@@ -424,7 +425,7 @@ def _distinct_planes(result: EstimationResult) -> tuple[int | None, int | None]:
 
 _SCALARS = (bool, int, float, str, np.integer, np.floating, np.bool_)
 #: diagnostics that constraint_plane_summary reports (summary["constraint_planes"]), not repeated in "diagnostics"
-_PLANE_KEYS = ("constraint_planes", "constraint_plane_sigmas", "constraint_init_epoch")
+_PLANE_KEYS = ("constraint_planes", "constraint_plane_sigmas", "constraint_init_epoch", "model_plane_shifts")
 
 
 def _scalar(v: Any) -> Any:
@@ -483,6 +484,24 @@ def constraint_plane_summary(diag: dict[str, Any]) -> dict[str, Any] | None:
     return out
 
 
+def model_plane_summary(diag: dict[str, Any]) -> dict[str, Any] | None:
+    """The model facades estimated as plane variables (graph.model_plane_sigma_m; diagnostics
+    "model_plane_shifts" {id: [shift m, sigma m]}): {"n", "shift_rms_m", "shift_max_abs_m", "sigma_mean_m",
+    "planes": {id: {"shift_m", "sigma_m"}}}, shift = estimated d - model d along the model normal (m); None
+    without them. The evaluation adds the true shifts (evaluation.planes.evaluate_model_planes)."""
+    shifts = diag.get("model_plane_shifts") or {}
+    if not shifts:
+        return None
+    a = np.array([v[0] for v in shifts.values()], dtype=float)
+    sg = np.array([v[1] for v in shifts.values()], dtype=float)
+    fin = sg[np.isfinite(sg)]
+    return {"n": int(a.size), "shift_rms_m": float(np.sqrt(np.mean(a ** 2))),
+            "shift_max_abs_m": float(np.max(np.abs(a))),
+            "sigma_mean_m": float(fin.mean()) if fin.size else None,
+            "planes": {str(f): {"shift_m": float(v[0]), "sigma_m": float(v[1]) if math.isfinite(v[1]) else None}
+                       for f, v in shifts.items()}}
+
+
 def estimator_stats(result: EstimationResult, wall_s: float, duration_s: float, n_nonfinite: int) -> dict[str, Any]:
     """The run-time part of an estimator's summary entry (evaluation adds the accuracy metrics)."""
     facades, cells = _distinct_planes(result)
@@ -511,6 +530,7 @@ def estimator_stats(result: EstimationResult, wall_s: float, duration_s: float, 
         "downweighted_epochs": None if down is None else int(np.count_nonzero(down)),
         "diagnostics": _scalar_diagnostics(result.diagnostics),
         "constraint_planes": constraint_plane_summary(result.diagnostics),
+        "model_planes": model_plane_summary(result.diagnostics),
     }
 
 

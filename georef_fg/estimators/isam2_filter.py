@@ -126,4 +126,4 @@ class ISAM2Filter:
         K = len(r.records)
         return {"n_rejected": np.array([x.n_rejected for x in r.records], dtype=int),
                 "n_downweighted": count_graph(graph, values, K, r.builder.ctx.config.graph),
-                **constraint_plane_diagnostics(r.builder.planes, values)}   # planes without sigmas
+                **constraint_plane_diagnostics(r.builder.planes, values, None, r.builder.model_plane_priors)}   # planes without sigmas

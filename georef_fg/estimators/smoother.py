@@ -225,11 +225,11 @@ def build_problem(epochs: Sequence[Epoch], ctx: EstimationContext, assignments: 
                 g.add(b.motion_factor(k, dt))
         rest, ep_rest = asg, ep
         if vectorise and asg.n_points:
-            if not b.constraint_ids and "constraint" not in asg.plane_kind:
-                fixed = None                                  # every plane is fixed (no constraint facade)
+            if not b.constraint_ids and not b.model_planes and "constraint" not in asg.plane_kind:
+                fixed = None                                  # every plane is fixed (no plane variable)
             else:
-                fixed_plane = np.array([not b.is_constraint(pid, kind) for pid, kind in zip(asg.plane_ids,
-                                                                                         asg.plane_kind)])
+                fixed_plane = np.array([not b.is_plane_variable(pid, kind)
+                                        for pid, kind in zip(asg.plane_ids, asg.plane_kind)])
                 fixed = fixed_plane[np.asarray(asg.plane_index, dtype=np.int64)]
             if fixed is None or fixed.all():
                 rows, rest = slice(None), _rows_of(asg, np.zeros(0, dtype=np.int64))
@@ -509,7 +509,8 @@ class BatchSmoother:
             diagnostics["graph_passes"] = int(passes)
             diagnostics["smoothing_s"] = time.perf_counter() - t_own
             diagnostics.update(tm)
-            diagnostics.update(constraint_plane_diagnostics(r.builder.planes, sol.values, sol.marginal))
+            diagnostics.update(constraint_plane_diagnostics(r.builder.planes, sol.values, sol.marginal,
+                                                           r.builder.model_plane_priors))
             res = trajectory_result(self.name, graph.factors, sol.values, records, elapsed(), complete,
                                     iterations=[rounds] * K, diagnostics=diagnostics, marginals=marg)
         except (RuntimeError, IndexError) as exc:

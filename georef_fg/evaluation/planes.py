@@ -176,6 +176,15 @@ class FacadeTruth:
         self._ds = ds
         self._mesh = (np.asarray(mesh.vertices, float), np.asarray(mesh.triangles, dtype=np.int64))
 
+    def model_plane(self, facade_id: str):
+        """The model's plane of the facade (after plane(): the dataset is loaded), or None."""
+        if self._ds is None:
+            return None
+        try:
+            return self._ds.model.facade(facade_id).plane
+        except KeyError:
+            return None
+
     def plane(self, facade_id: str) -> TruePlane | None:
         if facade_id in self._cache:
             return self._cache[facade_id]
@@ -206,3 +215,28 @@ def evaluate_constraint_planes(planes: dict[str, Any], truth: FacadeTruth) -> No
             continue
         e["truth"] = true_plane_dict(tp)
         e.update(plane_errors(np.asarray(e["n"], float), float(e["d"]), tp))
+
+
+def evaluate_model_planes(entry: dict[str, Any], truth: FacadeTruth) -> None:
+    """Add, in place, to summary.json's "model_planes" entry (model_plane_summary) each plane's true shift
+    ("true_shift_m": the true wall face's centroid along the model normal, minus the model d) and its error
+    ("shift_error_m" = shift_m - true_shift_m), and over the planes with a truth "shift_error_rms_m",
+    "true_shift_rms_m" and "n_truth"; nothing where the truth is unknown."""
+    errs, trues = [], []
+    for fid, e in (entry.get("planes") or {}).items():
+        e.pop("true_shift_m", None), e.pop("shift_error_m", None)
+        tp = truth.plane(fid)
+        if tp is None or truth.model_plane(fid) is None:
+            continue
+        mp = truth.model_plane(fid)
+        ts = float(np.asarray(mp.n, float) @ tp.centroid - mp.d)
+        e["true_shift_m"] = ts
+        e["shift_error_m"] = float(e["shift_m"]) - ts
+        errs.append(e["shift_error_m"])
+        trues.append(ts)
+    for k in ("shift_error_rms_m", "true_shift_rms_m", "n_truth"):
+        entry.pop(k, None)
+    if errs:
+        entry["shift_error_rms_m"] = float(np.sqrt(np.mean(np.square(errs))))
+        entry["true_shift_rms_m"] = float(np.sqrt(np.mean(np.square(trues))))
+        entry["n_truth"] = len(errs)

@@ -18,7 +18,7 @@ import numpy as np
 
 from georef_fg.errors import DataError
 from georef_fg.evaluation.metrics import evaluate_estimate
-from georef_fg.evaluation.planes import FacadeTruth, evaluate_constraint_planes
+from georef_fg.evaluation.planes import FacadeTruth, evaluate_constraint_planes, evaluate_model_planes
 from georef_fg.evaluation.reference import Reference, Truth
 from georef_fg.io import results as rio
 
@@ -124,6 +124,8 @@ def evaluate_results_dir(results_dir: str | Path, reference: str | Path | None =
             entry.pop(k, None)
         if entry.get("constraint_planes"):
             evaluate_constraint_planes(entry["constraint_planes"], facade_truth)
+        if entry.get("model_planes"):
+            evaluate_model_planes(entry["model_planes"], facade_truth)
         if not rio.trajectory_paths(d, name)[0].is_file():
             continue
         entry.update(evaluate_trajectory_files(d, name, frame, ref, truth))
@@ -171,6 +173,14 @@ def format_summary_table(summary: dict[str, Any]) -> str:
             if isinstance(pl.get("angle_deg"), (int, float)):
                 lines.append(f"constraint plane {fid} ({name}): {100 * pl['distance_m']:+.2f} cm at the true "
                              f"facade's centre (max {100 * pl['max_distance_m']:.2f} cm), {pl['angle_deg']:.3f} deg")
+        mp = e.get("model_planes")
+        if mp and isinstance(mp.get("shift_rms_m"), (int, float)):
+            txt = (f"model planes ({name}): {mp['n']} estimated, shift from the model RMS "
+                   f"{100 * mp['shift_rms_m']:.2f} cm (max {100 * mp['shift_max_abs_m']:.2f} cm)")
+            if isinstance(mp.get("shift_error_rms_m"), (int, float)):
+                txt += (f"; true shifts RMS {100 * mp['true_shift_rms_m']:.2f} cm, estimate's error RMS "
+                        f"{100 * mp['shift_error_rms_m']:.2f} cm over {mp['n_truth']}")
+            lines.append(txt)
     pre = summary.get("preprocess_s")
     if isinstance(pre, (int, float)):
         lines.append(f"preprocessing (read, calibrate, subsample; shared): {pre:.2f} s")

@@ -13,6 +13,7 @@ facades <= 4 rows, factors.coplanarity_group_factor): the same cost, gradient an
 from __future__ import annotations
 
 import logging
+import math
 import re
 import sys
 from array import array
@@ -103,6 +104,11 @@ class GraphBuilder:
         self.planes = PlaneKeys() if planes is None else planes    # shared when a graph is rebuilt
         self._planes_in_graph: set[str] = set()
         self.sigma_model = cfg.measurement.sigma_ls_model_m
+        # LoD-2 model planes as variables with a prior at the model plane (graph.model_plane_sigma_m; None: fixed)
+        self.model_plane_sigma_m = cfg.graph.model_plane_sigma_m
+        self.model_plane_sigma_normal_rad = math.radians(cfg.graph.model_plane_sigma_normal_deg)
+        self.model_planes = self.model_plane_sigma_m is not None
+        self.model_plane_priors: dict[str, Plane] = self.planes.model_priors   # id -> model plane (the prior)
 
     # -- initial state ------------------------------------------------------------------------------------------
     def initial_values(self) -> tuple[gtsam.Pose3, FloatArray]:
@@ -175,9 +181,14 @@ class GraphBuilder:
     def is_constraint(self, plane_id: str, kind: str) -> bool:
         return kind == "constraint" or plane_id in self.constraint_ids
 
+    def is_plane_variable(self, plane_id: str, kind: str) -> bool:
+        """A plane variable in the graph: a constraint facade, or (graph.model_plane_sigma_m) a model facade;
+        the rest (DTM cells; model facades without the option) are fixed planes."""
+        return self.is_constraint(plane_id, kind) or (self.model_planes and kind == "model")
+
     def plane_keys_in_graph(self) -> list[int]:
-        """Keys P(c) of every constraint-facade plane added to the graph so far (the IEKF keeps these states
-        for the whole run, so a windowed backend must keep them too)."""
+        """Keys P(c) of every plane variable added to the graph so far, constraint facades and model planes
+        (the IEKF keeps constraint-plane states for the whole run, so a windowed backend keeps them too)."""
         return [self.planes.key(pid) for pid in sorted(self._planes_in_graph)]
 
     def epoch_factors(self, k: int, epoch: Epoch, asg: Assignment, pose_guess: gtsam.Pose3
@@ -194,7 +205,7 @@ class GraphBuilder:
         xk = X(k)
         if asg.n_points:
             kinds = asg.plane_kind
-            has_constraint = "constraint" in kinds or (
+            has_constraint = self.model_planes or "constraint" in kinds or (
                 bool(self.constraint_ids) and not self.constraint_ids.isdisjoint(asg.plane_ids))
             pidx = np.asarray(asg.plane_index)
             if self.kernel == "none" and not has_constraint:
@@ -208,6 +219,8 @@ class GraphBuilder:
                         continue
                     if self.is_constraint(pid, kind):
                         self._constraint(g, new, xk, pid, asg, rows, pose_guess)
+                    elif self.model_planes and kind == "model":
+                        self._model_plane(g, new, xk, pid, asg, rows)
                     elif self.kernel == "none":
                         fixed_rows.append(rows)
                     elif kind == "dtm":
@@ -241,6 +254,22 @@ class GraphBuilder:
             new.insert(kp, fac.plane_value(plane))
             g.add(fac.plane_prior_factor(kp, plane, PLANE_PRIOR_SIGMA_NORMAL_RAD, PLANE_PRIOR_SIGMA_D_M))
             g.add(fac.plane_relation_factor(kp, self.relation, self.reference_normal))
+
+    def _model_plane(self, g, new, xk, pid, asg, rows) -> None:
+        """A model facade as a plane variable: its points' coplanarity factor on (X(k), P(f)) and, the first time,
+        the variable at the model plane with the prior N(model plane, sigma_normal^2 (2), sigma_m^2) -- the
+        LoD-2 model's accuracy; no relation factor (true walls lean)."""
+        first = pid not in self._planes_in_graph
+        self._planes_in_graph.add(pid)
+        kp = self.planes.key(pid)
+        g.add(fac.coplanarity_group_factor(xk, kp, asg.points_b[rows], asg.sigma_m[rows], self.kernel, self.k))
+        if first:
+            plane = self.model_plane_priors.get(pid)
+            if plane is None:
+                plane = self.model_plane_priors[pid] = Plane(np.asarray(asg.normals[rows[0]], dtype=float),
+                                                             float(asg.offsets[rows[0]]))
+            new.insert(kp, fac.plane_value(plane))
+            g.add(fac.plane_prior_factor(kp, plane, self.model_plane_sigma_normal_rad, self.model_plane_sigma_m))
 
 
 # -- outputs ------------------------------------------------------------------------------------------------------

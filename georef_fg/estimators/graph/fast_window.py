@@ -48,7 +48,7 @@ def applies(ctx: EstimationContext) -> bool:
     """Whether the fused loop has every factor the configuration can make (see the module docstring)."""
     cfg = ctx.config
     return (cfg.graph.robust_kernel == "none" and not cfg.graph.robust_pose_prior
-            and not cfg.constraints.facades)
+            and not cfg.constraints.facades and cfg.graph.model_plane_sigma_m is None)
 
 
 class _WindowState:

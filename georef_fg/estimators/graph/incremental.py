@@ -217,6 +217,8 @@ class WindowFilter:
     # -- results ------------------------------------------------------------------------------------------------
     def _block(self, key: int) -> slice:
         """The block of a key in the covariance (which holds the keys after the previous state)."""
+        if self._cov is None:
+            raise RuntimeError("the window has no solution yet (no successful update)")
         o = self._offs[key] - (self._p if self._cov.shape[0] < self._n else 0)
         return slice(o, o + self._dim(key))
 

@@ -43,11 +43,14 @@ def key_epoch(key: int) -> int:
 
 
 class PlaneKeys:
-    """Facade id <-> plane number c (in order of first use) <-> key P(c)."""
+    """Facade id <-> plane number c (in order of first use) <-> key P(c); `model_priors`: facade id -> its
+    model plane for the model facades that are plane variables (graph.model_plane_sigma_m), shared with the
+    key map when a graph is rebuilt."""
 
     def __init__(self) -> None:
         self._index: dict[str, int] = {}
         self._ids: list[str] = []
+        self.model_priors: dict = {}
 
     def __contains__(self, facade_id: str) -> bool:
         return facade_id in self._index
