@@ -59,3 +59,23 @@ def test_shipped_robust_file_equals_the_bench_setting():
         cfg = pipeline.load_run_config(None, SCENARIOS[name], REPO / "scenarios" / "settings" / "robust.toml")
         assert cfg == robust_config(base, 3.0, "huber")
         assert cfg != base
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "scenarios" / "settings").glob("*.toml")))
+def test_shipped_settings_files_are_valid_overlays(name):
+    """Every shipped settings file lays over a scenario without error and changes what it says it changes."""
+    cfg = pipeline.load_run_config(None, RIEGL, REPO / "scenarios" / "settings" / name)
+    assert cfg != load_scenario(RIEGL).estimation
+    if name == "model_planes.toml":                     # graph only: the IEKF / LKF settings are the scenario's
+        base = load_scenario(RIEGL).estimation
+        assert cfg.graph.model_plane_sigma_m == 0.03
+        assert cfg.model_copy(update={"graph": base.graph}) == base
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "scenarios" / "studies").glob("*.toml")))
+def test_shipped_study_files_load(name):
+    """Every shipped study file validates (its variants' dotted keys exist, its estimators are known)."""
+    from georef_fg.studies.config import load_study
+
+    st = load_study(REPO / "scenarios" / "studies" / name)
+    assert st.variants
