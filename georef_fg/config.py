@@ -115,7 +115,7 @@ class ConstraintConfig(_Frozen):
     """Constraint facades: plane states with |n| = 1 and a geometric relation (thesis Eqs. 5.18, 5.20)."""
 
     facades: tuple[str, ...] = ()
-    relation: Literal["vertical", "parallel", "orthogonal"] = "vertical"
+    relation: Literal["vertical", "parallel", "orthogonal", "none"] = "vertical"     # none: |n| = 1 only
     reference_facade: str | None = None
     method: Literal["projection", "perfect_measurement"] = "projection"
 

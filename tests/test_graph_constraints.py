@@ -2,11 +2,13 @@
 verticality; the estimated plane converges to the true one."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from georef_fg.config import ConstraintConfig
-from georef_fg.conventions import Plane
+from georef_fg.conventions import Plane, euler_to_matrix
 from georef_fg.estimators.graph.builder import fit_plane
 from georef_fg.estimators.graph.factors import plane_from_value
 from georef_fg.estimators.isam2_filter import ISAM2Filter
@@ -66,3 +68,30 @@ def test_constraint_plane_survives_a_gap_in_its_observation(estimator):
     assert res.complete and res.epochs == K
     err = np.linalg.norm(res.positions - scene.truth_t, axis=1)
     assert err.max() < 0.05
+
+
+@pytest.mark.parametrize("estimator", [ISAM2Filter, BatchSmoother])
+def test_leaning_constraint_plane_with_relation_none(estimator):
+    """constraints.relation = "none": no verticality rows, the plane variable may lean (0.5 deg here, exact
+    points): its estimate has the lean, the vertical one would not."""
+    a = np.radians(0.5)
+    n = np.array([0.0, np.cos(a), np.sin(a)])
+    planes = BOX_PLANES[:2] + (("wall_n", Plane(n, 15.0), "constraint"),) + BOX_PLANES[3:]
+    scene = make_scene(K=15, sigma_points=0.0, planes=planes, seed=3)
+    # make_scene draws wall heights after placing the points on the plane: put wall_n's back on the leaning one
+    for ep in scene.epochs:
+        asg = scene.assigner.table.pop(np.ascontiguousarray(ep.points_b).tobytes())
+        k = ep.index
+        R = euler_to_matrix(scene.truth_theta[k])
+        pw = ep.points_b @ R.T + scene.truth_t[k]
+        on = asg.plane_index == asg.plane_ids.index("wall_n")
+        pw[on, 1] = (15.0 - n[2] * pw[on, 2]) / n[1]
+        ep.points_b[:] = (pw - scene.truth_t[k]) @ R
+        scene.assigner.add(ep.points_b, replace(asg, points_b=ep.points_b))
+    cfg = make_config().model_copy(update={"constraints": ConstraintConfig(facades=("wall_n",), relation="none")})
+    est = estimator()
+    res = est.run(scene.epochs, make_ctx(scene, cfg))
+    nd = np.asarray(res.diagnostics["constraint_planes"]["wall_n"])
+    assert np.degrees(np.arccos(min(1.0, nd[:3] @ n))) < 0.01
+    assert nd[3] == pytest.approx(15.0, abs=1e-3)
+    assert np.max(np.linalg.norm(res.positions - scene.truth_t, axis=1)) < 1e-3

@@ -374,7 +374,8 @@ class _FakeModel:
 @pytest.mark.parametrize("relation,ref,method", [("vertical", None, "projection"),
                                                  ("parallel", "wall_e", "projection"),
                                                  ("orthogonal", "wall_s", "projection"),
-                                                 ("vertical", None, "perfect_measurement")])
+                                                 ("vertical", None, "perfect_measurement"),
+                                                 ("none", None, "projection")])
 def test_constraints_hold_after_every_update(relation, ref, method):
     rng = np.random.default_rng(5)
     dt, K = 0.1, 12
@@ -403,6 +404,36 @@ def test_constraints_hold_after_every_update(relation, ref, method):
     nd = run.x[run.layout.plane(0)]
     assert np.degrees(np.arccos(min(1.0, abs(nd[:3] @ BOX["wall_w"].n)))) < 0.5
     assert abs(nd[3] - BOX["wall_w"].d) < 0.05
+
+
+@pytest.mark.parametrize("relation", ["none", "vertical"])
+def test_leaning_constraint_facade(relation):
+    """wall_w leans 0.5 deg (top outward), noise-free points: relation "none" (|n| = 1 only) recovers the
+    leaning plane and the truth to 1e-6; "vertical" cannot represent it (the thesis's g2): its plane is off
+    by about the lean."""
+    rng = np.random.default_rng(8)
+    dt, K = 0.1, 15
+    tr = cv_truth(K, dt)
+    tan_a = math.tan(math.radians(0.5))
+    eps = []
+    for e in make_epochs(tr, dt, rng, n_per_plane=40):
+        R = euler_to_matrix(tr.theta[e.index])
+        pw = e.points_b @ R.T + tr.t[e.index]
+        w = slice(0, 40)                                   # wall_w's points come first (BOX order)
+        pw[w, 0] -= tan_a * pw[w, 2]                       # x = -6 - tan(a) z
+        eps.append(Epoch(e.index, e.time_s, (pw - tr.t[e.index]) @ R, e.scanner_id))
+    n_true = np.array([-1.0, 0.0, -tan_a]) / math.hypot(1.0, tan_a)
+    d_true = 6.0 / math.hypot(1.0, tan_a)
+    cfg = EstimationConfig(iekf=IEKFConfig(tolerance=1e-10, max_iterations=20),
+                           constraints=ConstraintConfig(facades=("wall_w",), relation=relation))
+    res = IEKF().run(eps, ctx_for(cfg, NearestPlaneAssigner(constraint=("wall_w",)), truth_initial(tr), dt))
+    nd = np.asarray(res.diagnostics["constraint_planes"]["wall_w"])
+    ang = math.degrees(math.acos(min(1.0, float(nd[:3] @ n_true))))
+    if relation == "none":
+        np.testing.assert_allclose(nd, np.append(n_true, d_true), atol=1e-6)
+        assert np.max(np.abs(res.positions - tr.t)) < 1e-6
+    else:
+        assert abs(nd[2]) < 1e-9 and 0.4 < ang < 0.6
 
 
 def test_constraint_facade_noise_free_recovers_plane_and_truth():

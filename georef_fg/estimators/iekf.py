@@ -247,6 +247,8 @@ class Constraints:
             # two unit vectors orthogonal to m: with |n| = 1 they force n = +-m
             _, _, Vt = np.linalg.svd(m[None, :])
             self.rel_rows = Vt[1:3]
+        elif relation == "none":
+            self.rel_rows = np.zeros((0, 3))      # |n| = 1 only: the plane may lean
         else:
             raise ValueError(f"unknown relation {relation!r}")
 
@@ -388,7 +390,7 @@ class _Run:
     def _make_constraints(self, ctx: EstimationContext) -> Constraints:
         cc = self.cfg.constraints
         ref = None
-        if cc.relation != "vertical":
+        if cc.relation in ("parallel", "orthogonal"):
             if cc.reference_facade is None:
                 raise ConfigError(f"relation '{cc.relation}' needs constraints.reference_facade",
                                   "constraints.reference_facade")

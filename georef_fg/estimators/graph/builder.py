@@ -95,7 +95,7 @@ class GraphBuilder:
         self.constraint_ids = frozenset(cfg.constraints.facades)
         self.relation = cfg.constraints.relation
         self.reference_normal = None
-        if self.relation != "vertical" and self.constraint_ids:
+        if self.relation in ("parallel", "orthogonal") and self.constraint_ids:
             ref = cfg.constraints.reference_facade
             if ref is None or ctx.model is None:
                 raise ValueError(f"constraint relation {self.relation!r} needs constraints.reference_facade "
@@ -253,7 +253,8 @@ class GraphBuilder:
             plane = fit_plane(pb @ R.T + t, asg.normals[rows[0]])
             new.insert(kp, fac.plane_value(plane))
             g.add(fac.plane_prior_factor(kp, plane, PLANE_PRIOR_SIGMA_NORMAL_RAD, PLANE_PRIOR_SIGMA_D_M))
-            g.add(fac.plane_relation_factor(kp, self.relation, self.reference_normal))
+            if self.relation != "none":                  # none: the unit normal only (OrientedPlane3)
+                g.add(fac.plane_relation_factor(kp, self.relation, self.reference_normal))
 
     def _model_plane(self, g, new, xk, pid, asg, rows) -> None:
         """A model facade as a plane variable: its points' coplanarity factor on (X(k), P(f)) and, the first time,
