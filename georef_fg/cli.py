@@ -38,7 +38,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from georef_fg.pipeline import run_from_cli
 
     run_from_cli(Path(args.source), Path(args.out), estimators=args.estimators, epochs=args.epochs,
-                 config=None if args.config is None else Path(args.config), resume=args.resume,
+                 config=None if not args.config else [Path(c) for c in args.config], resume=args.resume,
                  progress=not args.quiet, report=not args.no_report, checkpoint_every=args.checkpoint_every)
     return 0
 
@@ -113,9 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--estimators", type=_estimator_list, default=None,
                    help="comma-separated: lkf,iekf,isam2,smoother,fixed-lag (default: the config's list)")
     s.add_argument("--epochs", type=int, default=None)
-    s.add_argument("--config", default=None,
+    s.add_argument("--config", action="append", default=None, metavar="CONFIG",
                    help="TOML with an [estimation] table laid over the scenario's / dataset's settings (the keys "
-                        "it sets replace theirs), e.g. scenarios/settings/robust.toml")
+                        "it sets replace theirs), e.g. scenarios/settings/robust.toml; repeatable, laid over in "
+                        "order (e.g. robust.toml, then model_planes.toml)")
     s.add_argument("--resume", action="store_true",
                    help="continue a killed run: finished estimators are kept, the LKF/IEKF continue from their "
                         "newest epoch checkpoint, the graph estimators restart")

@@ -175,10 +175,12 @@ def resolve_source(source: Path, out: Path, epochs: int | None, progress: bool) 
     raise DataError("expected a SCENARIO.toml or a dataset directory", source)
 
 
-def load_run_config(dataset: Any, scenario_path: Path | None, config_path: Path | None) -> EstimationConfig:
-    """The scenario's [estimation] table > the dataset's copied one > defaults, with the --config file (if any)
-    laid over it: the keys the file sets replace the base's (config.load_estimation_config with base), so a
-    file of a few settings (e.g. scenarios/settings/robust.toml) changes only those."""
+def load_run_config(dataset: Any, scenario_path: Path | None,
+                    config_path: "Path | Sequence[Path] | None") -> EstimationConfig:
+    """The scenario's [estimation] table > the dataset's copied one > defaults, with the --config file(s) (if
+    any) laid over it in order: the keys a file sets replace the base's (config.load_estimation_config with
+    base), so a file of a few settings (e.g. scenarios/settings/robust.toml) changes only those, and a second
+    file (e.g. model_planes.toml) adds its keys on top."""
     base = None
     if scenario_path is not None:
         from georef_fg.sim.config import load_scenario
@@ -188,8 +190,13 @@ def load_run_config(dataset: Any, scenario_path: Path | None, config_path: Path 
         cfg_path = getattr(dataset, "estimation_config_path", None)
         if cfg_path is not None and Path(cfg_path).is_file():
             base = load_estimation_config(cfg_path)
-    if config_path is not None:
-        return load_estimation_config(config_path, base=base or EstimationConfig())
+    paths = [] if config_path is None else ([config_path] if isinstance(config_path, (str, Path))
+                                            else list(config_path))
+    if paths:
+        cfg = base or EstimationConfig()
+        for p in paths:
+            cfg = load_estimation_config(p, base=cfg)
+        return cfg
     if base is None:
         log.warning("no estimation settings in the dataset or on the command line: using the defaults")
         return EstimationConfig()
@@ -968,7 +975,7 @@ def run(dataset: Any, cfg: EstimationConfig, estimators: Sequence[str | Estimato
 
 
 def run_from_cli(source: Path, out: Path, estimators: Sequence[str] | None = None, epochs: int | None = None,
-                 config: Path | None = None, resume: bool = False, progress: bool = True,
+                 config: "Path | Sequence[Path] | None" = None, resume: bool = False, progress: bool = True,
                  report: bool = True, checkpoint_every: int | None = None) -> RunResult:
     """`georef-fg run`: simulate a scenario file first (cached), run, print the summary table, build the report.
 

@@ -79,3 +79,30 @@ def test_shipped_study_files_load(name):
 
     st = load_study(REPO / "scenarios" / "studies" / name)
     assert st.variants
+
+
+def test_two_overlays_in_order_equal_the_bench_setting():
+    """--config robust.toml --config model_planes.toml = tools/bench_robustness.py's "robust-model-planes"; the
+    later file wins where both set a key."""
+    sys.path.insert(0, str(REPO / "tools"))
+    try:
+        from bench_robustness import MODEL_PLANE_SIGMA_M, robust_config
+    finally:
+        sys.path.pop(0)
+
+    s = REPO / "scenarios" / "settings"
+    scen = REPO / "scenarios" / "urban_canyon_artificial.toml"
+    cfg = pipeline.load_run_config(None, scen, [s / "robust.toml", s / "model_planes.toml"])
+    base = load_scenario(scen).estimation
+    assert cfg == robust_config(base, 3.0, "huber", model_planes_m=MODEL_PLANE_SIGMA_M)
+    assert cfg.graph.model_plane_sigma_m == 0.03 and cfg.graph.robust_kernel == "huber"
+    rev = pipeline.load_run_config(None, scen, [s / "model_planes.toml", s / "robust.toml"])
+    assert rev == cfg                                   # disjoint keys: the order does not matter here
+
+
+def test_later_overlay_wins(tmp_path):
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text("[estimation.graph]\nrobust_k = 2.0\nrobust_kernel = \"huber\"\n")
+    b.write_text("[estimation.graph]\nrobust_k = 3.0\n")
+    cfg = pipeline.load_run_config(None, RIEGL, [a, b])
+    assert cfg.graph.robust_k == 3.0 and cfg.graph.robust_kernel == "huber"

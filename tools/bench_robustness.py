@@ -31,7 +31,11 @@ Each dataset is run with these settings of the scenario's estimation config (--s
   robust-epoch  robust without the temporal facade test (the per-epoch gates only; not run by default);
   robust-gated  robust + the innovation gate in the incremental graph loops, graph.innovation_gate_k = --gate-k
               (the iSAM2 filter then makes the IEKF's gate decisions; georef_fg/estimators/innovation_gate.py;
-              the smoother starts from that filter pass; not run by default).
+              the smoother starts from that filter pass; not run by default);
+  model-planes  non-robust + the model facades as plane variables, graph.model_plane_sigma_m = 0.03
+              (docs/decisions.md #31; not run by default);
+  robust-model-planes  robust + the same (scenarios/settings/robust.toml + model_planes.toml; not run by
+              default).
 Printed per estimator and setting: 3-D RMSE (laser tracker reference) of the clean run and of every faulted
 dataset with its rise over the clean run of the same setting (%), and the maximum 3-D position deviation of the
 burst run from the clean run (cm, over all epochs, so during and after the burst; the burst epochs must be
@@ -53,18 +57,21 @@ SCENARIOS = {"clean": REPO / "scenarios" / "urban_canyon_artificial.toml",
              "faulted": REPO / "scenarios" / "faults" / "urban_canyon_artificial_clutter_moved.toml",
              "faulted_facade": REPO / "scenarios" / "faults" / "urban_canyon_artificial_clutter_facade_moved.toml",
              "burst": REPO / "scenarios" / "faults" / "urban_canyon_artificial_pose_burst.toml"}
+#: graph.model_plane_sigma_m of the model-planes settings (scenarios/settings/model_planes.toml)
+MODEL_PLANE_SIGMA_M = 0.03
 #: faulted datasets of the table: (dataset key, column label)
 FAULTED = (("faulted", "fault"), ("oracle", "oracle"), ("faulted_facade", "fault-wall"),
            ("oracle_facade", "oracle-wall"))
 
 
 def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True, temporal: bool = True,
-                  graph_gate: bool = False, pose_gate: str = "components"):
-    """The "kernels" (gates=False), "robust", "robust-epoch" (temporal=False) or "robust-gated" (graph_gate=True)
-    settings of the module docstring; pose_gate: the innovation gate's pose rule (iekf and graph)."""
+                  graph_gate: bool = False, pose_gate: str = "components", model_planes_m: float | None = None):
+    """The "kernels" (gates=False), "robust", "robust-epoch" (temporal=False), "robust-gated" (graph_gate=True)
+    or "robust-model-planes" (model_planes_m) settings of the module docstring; pose_gate: the innovation
+    gate's pose rule (iekf and graph)."""
     graph = cfg.graph.model_copy(update={"robust_kernel": kernel, "robust_pose_prior": True,
                                          "innovation_gate_k": gate_k if graph_gate else None,
-                                         "pose_gate": pose_gate})
+                                         "pose_gate": pose_gate, "model_plane_sigma_m": model_planes_m})
     iekf = cfg.iekf.model_copy(update={"innovation_gate_k": gate_k, "pose_gate": pose_gate})
     upd = {"graph": graph, "iekf": iekf}
     if gates:
@@ -124,9 +131,14 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
                     "robust-epoch": robust_config(sc0.estimation, gate_k, kernel, temporal=False,
                                                   pose_gate=pose_gate),
                     "robust-gated": robust_config(sc0.estimation, gate_k, kernel, graph_gate=True,
-                                                  pose_gate=pose_gate)}
+                                                  pose_gate=pose_gate),
+                    "model-planes": sc0.estimation.model_copy(update={"graph": sc0.estimation.graph.model_copy(
+                        update={"model_plane_sigma_m": MODEL_PLANE_SIGMA_M})}),
+                    "robust-model-planes": robust_config(sc0.estimation, gate_k, kernel, pose_gate=pose_gate,
+                                                         model_planes_m=MODEL_PLANE_SIGMA_M)}
+    optional = ("robust-epoch", "robust-gated", "model-planes", "robust-model-planes")
     settings = {k: v for k, v in all_settings.items()
-                if (setting_names is None and k not in ("robust-epoch", "robust-gated"))
+                if (setting_names is None and k not in optional)
                 or (setting_names and k in setting_names)}
     clutter: dict = {}
     runs: dict = {}
