@@ -194,6 +194,8 @@ def format_validation_error(err: ValidationError) -> str:
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"])
         msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"]
+        if e["type"] == "value_error":                   # our validators' own message, without pydantic's prefix
+            msg = msg.removeprefix("Value error, ")
         parts.append(f"{loc}: {msg}")
     return "; ".join(parts)
 
