@@ -128,6 +128,10 @@ class IEKFConfig(_Frozen):
     # component within k sigma) or "chi2" (the block's normalised innovation squared within the chi-square
     # quantile of the k-sigma probability, 3 dof)
     pose_gate: Literal["components", "chi2"] = "components"
+    # LoD-2 model planes as plane states with a prior at the model plane (as graph.model_plane_sigma_m,
+    # decisions #31); None = fixed planes (the thesis's)
+    model_plane_sigma_m: float | None = Field(None, gt=0)
+    model_plane_sigma_normal_deg: float = Field(0.001, gt=0)
 
 
 class GraphConfig(_Frozen):

@@ -16,6 +16,7 @@ from georef_fg.conventions import Plane, euler_to_matrix
 from georef_fg.errors import ConfigError
 from georef_fg.estimators.base import Assignment, Epoch
 from georef_fg.estimators.fixed_lag import FixedLagSmoother
+from georef_fg.estimators.iekf import IEKF
 from georef_fg.estimators.graph import fast_window
 from georef_fg.estimators.isam2_filter import ISAM2Filter
 from georef_fg.estimators.smoother import BatchSmoother
@@ -72,11 +73,17 @@ def expected_east_error(s: float | None) -> float:
     return ERR_E * (1 / v_e) / (1 / v_e + 1 / v_w)
 
 
+def _config(s: float | None):
+    """make_config with the model planes (sigma s) in the graph AND the IEKF."""
+    cfg = make_config(model_plane_sigma_m=s)
+    return cfg.model_copy(update={"iekf": cfg.iekf.model_copy(update={"model_plane_sigma_m": s})})
+
+
 @pytest.mark.parametrize("s", [None, 0.03])
-@pytest.mark.parametrize("estimator", [BatchSmoother, ISAM2Filter, FixedLagSmoother])
+@pytest.mark.parametrize("estimator", [BatchSmoother, ISAM2Filter, FixedLagSmoother, IEKF])
 def test_east_error_is_the_closed_form(estimator, s):
     scene = _scene()
-    cfg = make_config(model_plane_sigma_m=s)
+    cfg = _config(s)
     res = estimator().run(scene.epochs, make_ctx(scene, cfg))
     assert res.complete
     e = res.positions[:, 0] - scene.truth_t[:, 0]
@@ -93,8 +100,11 @@ def test_east_error_is_the_closed_form(estimator, s):
     # the west wall's (normal -x): -e
     assert shifts["wall_e"][0] == pytest.approx(want - ERR_E, abs=2e-3)
     assert shifts["wall_w"][0] == pytest.approx(-want, abs=2e-3)
-    if estimator is BatchSmoother:                                               # marginals: sigma_d < s
+    if estimator in (BatchSmoother, IEKF):                                       # marginals: sigma_d < s
         assert 0.0 < shifts["wall_e"][1] < s
+    if estimator is IEKF:
+        assert not res.diagnostics["constraint_planes"]                         # model planes are not those
+        assert not res.diagnostics["constraint_active"].any()
 
 
 def test_tiny_prior_is_the_fixed_model():
@@ -141,3 +151,44 @@ def test_summary_entry_and_truth_comparison():
     assert entry["planes"]["a"]["shift_error_m"] == pytest.approx(0.005)
     assert "true_shift_m" not in entry["planes"]["b"]
     assert entry["n_truth"] == 1 and entry["shift_error_rms_m"] == pytest.approx(0.005)
+
+
+def test_iekf_constraint_facade_beside_model_planes_and_resume():
+    """IEKF with model plane states AND a constraint facade: the constraints hold for the constraint plane
+    only (|n| = 1, vertical), the model planes keep their (non-vertical allowed) normals; a run stopped
+    half-way and continued from get_state() gives the uninterrupted run's numbers."""
+    from georef_fg.config import ConstraintConfig
+    from georef_fg.estimators.iekf import _Run
+
+    scene = _scene()
+    base = _config(0.03)
+    cfg = base.model_copy(update={"constraints": ConstraintConfig(facades=("wall_n",))})
+    kinds = {"wall_n": "constraint"}
+    for ep in scene.epochs:                       # mark wall_n as the constraint facade in every assignment
+        key = np.ascontiguousarray(ep.points_b).tobytes()
+        a = scene.assigner.table[key]
+        scene.assigner.table[key] = Assignment(a.points_b, a.normals, a.offsets, a.sigma_m, a.plane_index,
+                                               a.plane_ids, tuple(kinds.get(i, k) for i, k in
+                                                                  zip(a.plane_ids, a.plane_kind)))
+    ctx = make_ctx(scene, cfg)
+    full = _Run(ctx)
+    for ep in scene.epochs:
+        full.step(ep)
+    lay = full.layout
+    assert set(lay.plane_ids) == {"wall_e", "wall_w", "wall_n", "wall_s"}
+    c = lay.plane_index("wall_n")
+    n = full.x[lay.normal(c)]
+    assert abs(np.linalg.norm(n) - 1.0) < 1e-9 and abs(n[2]) < 1e-9
+    assert set(full.model_plane_shifts()) == {"wall_e", "wall_w", "wall_s"}
+    assert set(full.planes()[0]) == {"wall_n"}
+    half = _Run(ctx)
+    for ep in scene.epochs[:7]:
+        half.step(ep)
+    state = half.get_state()
+    cont = _Run(ctx)
+    cont.set_state(state)
+    for ep in scene.epochs[7:]:
+        cont.step(ep)
+    np.testing.assert_array_equal(cont.x, full.x)
+    np.testing.assert_array_equal(cont.P, full.P)
+    assert cont.model_plane_shifts() == full.model_plane_shifts()

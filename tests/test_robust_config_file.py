@@ -66,10 +66,10 @@ def test_shipped_settings_files_are_valid_overlays(name):
     """Every shipped settings file lays over a scenario without error and changes what it says it changes."""
     cfg = pipeline.load_run_config(None, RIEGL, REPO / "scenarios" / "settings" / name)
     assert cfg != load_scenario(RIEGL).estimation
-    if name == "model_planes.toml":                     # graph only: the IEKF / LKF settings are the scenario's
+    if name == "model_planes.toml":                     # the graph's and the IEKF's, nothing else
         base = load_scenario(RIEGL).estimation
-        assert cfg.graph.model_plane_sigma_m == 0.03
-        assert cfg.model_copy(update={"graph": base.graph}) == base
+        assert cfg.graph.model_plane_sigma_m == cfg.iekf.model_plane_sigma_m == 0.03
+        assert cfg.model_copy(update={"graph": base.graph, "iekf": base.iekf}) == base
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "scenarios" / "studies").glob("*.toml")))
@@ -95,7 +95,8 @@ def test_two_overlays_in_order_equal_the_bench_setting():
     cfg = pipeline.load_run_config(None, scen, [s / "robust.toml", s / "model_planes.toml"])
     base = load_scenario(scen).estimation
     assert cfg == robust_config(base, 3.0, "huber", model_planes_m=MODEL_PLANE_SIGMA_M)
-    assert cfg.graph.model_plane_sigma_m == 0.03 and cfg.graph.robust_kernel == "huber"
+    assert cfg.graph.model_plane_sigma_m == cfg.iekf.model_plane_sigma_m == 0.03
+    assert cfg.graph.robust_kernel == "huber"
     rev = pipeline.load_run_config(None, scen, [s / "model_planes.toml", s / "robust.toml"])
     assert rev == cfg                                   # disjoint keys: the order does not matter here
 

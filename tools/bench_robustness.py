@@ -32,8 +32,8 @@ Each dataset is run with these settings of the scenario's estimation config (--s
   robust-gated  robust + the innovation gate in the incremental graph loops, graph.innovation_gate_k = --gate-k
               (the iSAM2 filter then makes the IEKF's gate decisions; georef_fg/estimators/innovation_gate.py;
               the smoother starts from that filter pass; not run by default);
-  model-planes  non-robust + the model facades as plane variables, graph.model_plane_sigma_m = 0.03
-              (docs/decisions.md #31; not run by default);
+  model-planes  non-robust + the model facades as plane variables / states, graph. and
+              iekf.model_plane_sigma_m = 0.03 (docs/decisions.md #31; not run by default);
   robust-model-planes  robust + the same (scenarios/settings/robust.toml + model_planes.toml; not run by
               default).
 Printed per estimator and setting: 3-D RMSE (laser tracker reference) of the clean run and of every faulted
@@ -72,7 +72,8 @@ def robust_config(cfg, gate_k: float, kernel: str, gates: bool = True, temporal:
     graph = cfg.graph.model_copy(update={"robust_kernel": kernel, "robust_pose_prior": True,
                                          "innovation_gate_k": gate_k if graph_gate else None,
                                          "pose_gate": pose_gate, "model_plane_sigma_m": model_planes_m})
-    iekf = cfg.iekf.model_copy(update={"innovation_gate_k": gate_k, "pose_gate": pose_gate})
+    iekf = cfg.iekf.model_copy(update={"innovation_gate_k": gate_k, "pose_gate": pose_gate,
+                                       "model_plane_sigma_m": model_planes_m})
     upd = {"graph": graph, "iekf": iekf}
     if gates:
         upd["assignment"] = cfg.assignment.model_copy(update={"occluder_test": True, "facade_consensus": True,
@@ -132,8 +133,9 @@ def bench(estimators: list[str], epochs: int | None, gate_k: float, kernel: str,
                                                   pose_gate=pose_gate),
                     "robust-gated": robust_config(sc0.estimation, gate_k, kernel, graph_gate=True,
                                                   pose_gate=pose_gate),
-                    "model-planes": sc0.estimation.model_copy(update={"graph": sc0.estimation.graph.model_copy(
-                        update={"model_plane_sigma_m": MODEL_PLANE_SIGMA_M})}),
+                    "model-planes": sc0.estimation.model_copy(update={
+                        "graph": sc0.estimation.graph.model_copy(update={"model_plane_sigma_m": MODEL_PLANE_SIGMA_M}),
+                        "iekf": sc0.estimation.iekf.model_copy(update={"model_plane_sigma_m": MODEL_PLANE_SIGMA_M})}),
                     "robust-model-planes": robust_config(sc0.estimation, gate_k, kernel, pose_gate=pose_gate,
                                                          model_planes_m=MODEL_PLANE_SIGMA_M)}
     optional = ("robust-epoch", "robust-gated", "model-planes", "robust-model-planes")

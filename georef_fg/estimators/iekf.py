@@ -174,11 +174,12 @@ class _PlaneRows:
     E = [A_o | h] / sigma, A = [n_c^T, n_c^T dR_j p_b, ..., (t + R p_b)^T, -1, ...].
     """
 
-    __slots__ = ("points_b", "cidx", "sw", "n", "_rows", "_cols")
+    __slots__ = ("points_b", "cidx", "sw", "n", "_rows", "_cols", "con")
 
     def __init__(self, points_b: FloatArray, cidx: np.ndarray, sigma: FloatArray):
         self.points_b, self.cidx, self.sw = points_b, np.asarray(cidx, dtype=int), 1.0 / sigma
         self.n = int(points_b.shape[0])
+        self.con: np.ndarray | None = None        # per row: a constraint facade's (None: all are)
         self._index()
 
     def _index(self) -> None:
@@ -221,6 +222,8 @@ class _PlaneRows:
 
     def subset(self, keep: np.ndarray) -> None:
         self.points_b, self.cidx, self.sw = self.points_b[keep], self.cidx[keep], self.sw[keep]
+        if self.con is not None:
+            self.con = self.con[keep]
         self.n = int(self.points_b.shape[0])
         self._index()
 
@@ -256,18 +259,26 @@ class Constraints:
     def per_plane(self) -> int:
         return 1 + self.rel_rows.shape[0]
 
+    #: plane ids without constraint rows (model plane states, held by their prior; set by the IEKF run)
+    free: "dict | frozenset" = frozenset()
+
+    def constrained(self, layout: StateLayout) -> list[int]:
+        """Indices of the layout's planes that carry the constraints (all but the free ones)."""
+        return [c for c, pid in enumerate(layout.plane_ids) if pid not in self.free]
+
     def evaluate(self, layout: StateLayout, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """g (p,), D (p, dim) over all planes of the layout."""
+        """g (p,), D (p, dim) over the constrained planes of the layout."""
         k = self.per_plane
-        g = np.empty(k * layout.n_planes)
-        D = np.zeros((k * layout.n_planes, layout.dim))
-        for c in range(layout.n_planes):
+        cs = self.constrained(layout)
+        g = np.empty(k * len(cs))
+        D = np.zeros((k * len(cs), layout.dim))
+        for r, c in enumerate(cs):
             sl = layout.normal(c)
             n = x[sl]
-            g[k * c] = n @ n - 1.0
-            D[k * c, sl] = 2.0 * n
-            g[k * c + 1:k * c + k] = self.rel_rows @ n
-            D[k * c + 1:k * c + k, sl] = self.rel_rows
+            g[k * r] = n @ n - 1.0
+            D[k * r, sl] = 2.0 * n
+            g[k * r + 1:k * r + k] = self.rel_rows @ n
+            D[k * r + 1:k * r + k, sl] = self.rel_rows
         return g, D
 
 
@@ -386,6 +397,13 @@ class _Run:
         self.cons = self._make_constraints(ctx)
         self.init_epoch: dict[str, int] = {}
         self.t_prev: float | None = None
+        # model planes as states (iekf.model_plane_sigma_m): facade id -> its model plane [n, d] (the prior)
+        self.model_sigma = cfg.iekf.model_plane_sigma_m
+        self.model_sigma_n = math.radians(cfg.iekf.model_plane_sigma_normal_deg)
+        self.model_planes: dict[str, FloatArray] = {}
+        self.cons.free = self.model_planes                # no constraint rows for them (their prior holds n)
+        if self.model_sigma is not None:
+            self.fused = False                            # the fused kernel has fixed planes only
 
     def _make_constraints(self, ctx: EstimationContext) -> Constraints:
         cc = self.cfg.constraints
@@ -449,8 +467,8 @@ class _Run:
         ids = asg.plane_ids
         info["plane_ids"] = frozenset(ids) if used.shape[0] == len(ids) else frozenset(map(ids.__getitem__,
                                                                                           used.tolist()))
-        if plane_rows is not None and plane_rows.n:
-            info["active"] = True
+        if plane_rows is not None and plane_rows.n and (plane_rows.con is None or plane_rows.con.any()):
+            info["active"] = True                           # a constraint facade's points were used
         return info
 
     def _step_fused(self, ep: Epoch, asg: Assignment, info: dict) -> None:
@@ -493,7 +511,8 @@ class _Run:
         if asg.n_points == 0:
             return None, None, np.zeros(0, dtype=int)
         kinds = asg.plane_kind
-        con_planes = [i for i, k in enumerate(kinds) if k == "constraint"]
+        model_states = self.model_sigma is not None
+        con_planes = [i for i, k in enumerate(kinds) if k == "constraint" or (model_states and k == "model")]
         pidx = asg.plane_index
         if not con_planes:
             return (_FixedRows(asg.points_b, asg.normals, asg.offsets, asg.sigma_m), None, pidx)
@@ -506,6 +525,11 @@ class _Run:
         state_idx = np.full(len(kinds), -1)
         for i in con_planes:
             pid = asg.plane_ids[i]
+            if kinds[i] == "model":                         # a model plane state: prior at the model plane
+                if not self.layout.has_plane(pid):
+                    self._grow_model_plane(pid, asg.normals[pidx == i][0], float(asg.offsets[pidx == i][0]))
+                state_idx[i] = self.layout.plane_index(pid)
+                continue
             if pid not in self.constraint_ids:
                 log.warning("plane %s of kind 'constraint' is not in constraints.facades; used anyway", pid)
             if self.layout.has_plane(pid):
@@ -527,8 +551,22 @@ class _Run:
         plane_rows = None
         if np.any(con_pts):
             plane_rows = _PlaneRows(asg.points_b[con_pts], state_idx[pidx[con_pts]], asg.sigma_m[con_pts])
+            if model_states:                                # which rows are a constraint facade's (the flag)
+                plane_rows.con = np.asarray([kinds[j] == "constraint" for j in pidx[con_pts]], dtype=bool)
         point_plane = np.concatenate([pidx[fixed_mask], pidx[con_pts]])
         return fixed, plane_rows, point_plane
+
+    def _grow_model_plane(self, pid: str, n: FloatArray, d: float) -> None:
+        """Append a model facade's plane state [n, d] at its model plane, uncorrelated with the rest, covariance
+        sigma_n^2 (I - n n^T) (the normal's tangent) and sigma_d^2 (iekf.model_plane_sigma_m)."""
+        n = np.asarray(n, dtype=float)
+        cov = np.zeros((4, 4))
+        cov[:3, :3] = self.model_sigma_n ** 2 * (np.eye(3) - np.outer(n, n))
+        cov[3, 3] = self.model_sigma ** 2
+        cov += self.cfg.process.plane ** 2 * np.eye(4)     # no state is exactly known (as constraint planes)
+        self.layout, self.x, self.P = grow(self.layout, self.x, self.P, pid, np.append(n, d),
+                                           np.zeros((4, self.layout.dim)), cov)
+        self.model_planes[pid] = np.append(n, d)
 
     def _gate_pose(self, obs: PoseObservation, info: dict) -> PoseObservation | None:
         """Innovation gate on the pose information, per block (innovation_gate.gate_pose at x^-, P^-): a dropped
@@ -585,7 +623,7 @@ class _Run:
             J_obs = np.diag(w_obs)
             z_t = np.asarray(obs.t, dtype=float)
             z_th = np.asarray(obs.theta, dtype=float)
-        perfect = self.method == "perfect_measurement" and has_planes
+        perfect = self.method == "perfect_measurement" and has_planes and bool(self.cons.constrained(lay))
         have_fixed = fixed is not None and fixed.n > 0
         have_planes_rows = plane_rows is not None and plane_rows.n > 0
         xm = x_minus
@@ -643,7 +681,7 @@ class _Run:
         return 0.5 * (Pp + Pp.T)
 
     def _enforce(self) -> None:
-        if self.layout.n_planes == 0:
+        if self.layout.n_planes == 0 or not self.cons.constrained(self.layout):
             return
         if self.method == "projection":
             self.x, self.P = project_constraints(self.layout, self.x, self.P, self.cons)
@@ -658,7 +696,8 @@ class _Run:
         """Everything a later epoch depends on (epoch checkpoints, georef_fg.checkpoint): x, P, the constraint
         planes in the state (in layout order), their initialisation epochs, the previous epoch time."""
         return {"x": self.x, "P": self.P, "plane_ids": list(self.layout.plane_ids),
-                "init_epoch": dict(self.init_epoch), "t_prev": self.t_prev}
+                "init_epoch": dict(self.init_epoch), "t_prev": self.t_prev,
+                "model_planes": {k: v.tolist() for k, v in self.model_planes.items()}}
 
     def set_state(self, state: dict) -> None:
         """Restore a get_state() result exactly (the run continues as if never interrupted)."""
@@ -667,13 +706,28 @@ class _Run:
         self.P = np.array(state["P"], dtype=float)
         self.init_epoch = {str(k): int(v) for k, v in state["init_epoch"].items()}
         self.t_prev = None if state["t_prev"] is None else float(state["t_prev"])
+        self.model_planes.clear()                         # the same dict as self.cons.free
+        self.model_planes.update({str(k): np.asarray(v, dtype=float)
+                                  for k, v in (state.get("model_planes") or {}).items()})
 
     def planes(self) -> tuple[dict, dict]:
+        """The constraint planes' estimates [n, d] and their sigmas (model plane states: model_plane_shifts)."""
         lay = self.layout
-        est = {pid: self.x[lay.plane(c)].tolist() for c, pid in enumerate(lay.plane_ids)}
+        cs = [(c, pid) for c, pid in enumerate(lay.plane_ids) if pid not in self.model_planes]
+        est = {pid: self.x[lay.plane(c)].tolist() for c, pid in cs}
         sig = {pid: np.sqrt(np.clip(np.diag(self.P[lay.plane(c), lay.plane(c)]), 0, None)).tolist()
-               for c, pid in enumerate(lay.plane_ids)}
+               for c, pid in cs}
         return est, sig
+
+    def model_plane_shifts(self) -> dict[str, list[float]]:
+        """Model plane states: facade id -> [estimated d - model d (m), its sigma (m)] (as the graph's)."""
+        lay = self.layout
+        out = {}
+        for pid, prior in self.model_planes.items():
+            c = lay.plane_index(pid)
+            j = lay.plane(c).start + 3
+            out[pid] = [float(self.x[j] - prior[3]), float(np.sqrt(max(self.P[j, j], 0.0)))]
+        return out
 
 
 class IEKF:
@@ -746,6 +800,7 @@ class IEKF:
             "constraint_planes": est,
             "constraint_plane_sigmas": sig,
             "constraint_init_epoch": dict(run.init_epoch),
+            **({"model_plane_shifts": run.model_plane_shifts()} if run.model_planes else {}),
             "n_gated": gated,
             "n_pose_blocks_gated": pose_gated,
             "n_rejected": rejected,
