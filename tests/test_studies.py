@@ -525,3 +525,26 @@ def test_crash_safe_pool_stops_its_workers_on_an_exception():
     assert queued.cancelled()
     assert running.done() and not running.cancelled()
     assert "died" in str(running.exception())
+
+
+@pytest.mark.slow
+def test_resume_reruns_a_variant_whose_settings_changed(tmp_path, caplog):
+    """Edit a variant's settings, then --resume: its tasks run again (warned), the unchanged variant's are
+    kept -- not the old numbers under the new settings."""
+    import logging
+
+    text = STUDY.replace("realisations = 3", "realisations = 1")
+    study = _write(tmp_path, text)
+    out = tmp_path / "out"
+    res = run_study(study, out, None)
+    assert res.executed == 2 and not res.failed
+    ids = {t["task"]["variant"]: t["run_id"] for t in _tasks(out)}
+    _write(tmp_path, text.replace('sigma_ls_model_m" = 0.1', 'sigma_ls_model_m" = 0.05'))
+    with caplog.at_level(logging.WARNING, logger="georef_fg.studies.runner"):
+        res2 = run_study(study, out, None, resume=True)
+    assert res2.executed == 1 and not res2.failed
+    ids2 = {t["task"]["variant"]: t["run_id"] for t in _tasks(out)}
+    assert ids2["base"] == ids["base"] and ids2["tight"] != ids["tight"]
+    assert any("settings changed" in r.getMessage() for r in caplog.records)
+    res3 = run_study(study, out, None, resume=True)          # now up to date: nothing to run
+    assert res3.executed == 0

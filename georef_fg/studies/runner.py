@@ -7,7 +7,8 @@ Datasets (`datasets/<key>/`): with realise = "pose_information" (default) one ba
 configuration (the scenario's seed) and per task a realisation dataset of links to it with re-drawn pose
 information (georef_fg.sim.realisation); with realise = "full" one simulation per (simulation settings, seed,
 epochs). The base dataset's model, DTM and tracks are parsed once per worker process (cached).
-`resume=True` skips every task whose task.json exists.
+`resume=True` skips every task whose task.json exists with the same run key (settings changed since: run
+again).
 """
 from __future__ import annotations
 
@@ -283,7 +284,8 @@ def _rows_from_summary(task: dict[str, Any], summary: dict[str, Any]) -> list[di
 
 def run_task(task: dict[str, Any]) -> dict[str, Any]:
     """Worker entry point: simulate or realise the dataset (cached), run the estimators, write task.json;
-    returns its content. A finished task (task.json present) is returned as it is, without running anything.
+    returns its content. A finished task (task.json present, same run key) is returned as it is, without
+    running anything; a stale one (other settings) is removed and run again.
 
     task.json: the task (without its scenario documents), the rows, error, wall_s, pid, run_id and `timings`
     (s): simulate_s, realise_s, load_s (dataset parse, ~0 when cached), preprocess_s, estimators {name:
@@ -293,7 +295,9 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     task_dir = Path(task["task_dir"])
     done = task_dir / TASK_FILE
     if done.is_file():
-        return json.loads(done.read_text())
+        if _finished(task, warn=False):
+            return json.loads(done.read_text())
+        shutil.rmtree(task_dir)          # stale: left by other settings of this task (run_study warned)
     from georef_fg.io.results import atomic_write_text
     from georef_fg.pipeline import run
 
@@ -521,8 +525,23 @@ def _worker_died(e: BaseException) -> bool:
     return isinstance(e, (WorkerCrashed, BrokenProcessPool)) or type(e).__name__ == "KilledWorker"
 
 
-def _finished(task: dict[str, Any]) -> bool:
-    return (Path(task["task_dir"]) / TASK_FILE).is_file()
+def _finished(task: dict[str, Any], warn: bool = True) -> bool:
+    """A task.json of THIS task: the same run_key (effective scenario, seed, epochs, estimators). One left by
+    an earlier version of the study file (a variant's settings changed, then --resume) is stale: the task is
+    run again (warned), not silently kept."""
+    f = Path(task["task_dir"]) / TASK_FILE
+    if not f.is_file():
+        return False
+    try:
+        old = (json.loads(f.read_text()).get("task") or {}).get("run_key")
+    except (OSError, ValueError):
+        old = None
+    if old is not None and old != task["run_key"]:
+        if warn:
+            log.warning("task %s/r%03d: its settings changed since it ran (run key %s, now %s): run again",
+                        task["variant"], task["realisation"], old, task["run_key"])
+        return False
+    return True
 
 
 def complete_duplicate(task: dict[str, Any], source: dict[str, Any]) -> None:
