@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from georef_fg.conventions import Pose
 from georef_fg.errors import ConfigError
 
 _PATH = Path(__file__).resolve().parents[1] / "tools" / "check_iekf_constraint.py"
@@ -48,7 +49,7 @@ def test_heading_error_moves_points_by_lever_times_angle():
     n = np.array([0.0, 1.0, 0.0])              # the points lie ~8 m to the -x side: lever 8 m along y
     expect = []
     for k, pb in pts:
-        r = cic._world(ds.truth.t[k], ds.truth.theta[k], pb) - ds.truth.t[k]
+        r = Pose(ds.truth.t[k], ds.truth.theta[k]).transform(pb) - ds.truth.t[k]
         expect.append(np.cross([0.0, 0.0, e], r) @ n)
     m, _ = cic.point_displacement(res, ds, pts, n)
     assert m == pytest.approx(float(np.mean(np.concatenate(expect))), abs=e * e * 15.0)   # 2nd order: e^2 |r| / 2

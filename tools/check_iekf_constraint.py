@@ -6,8 +6,9 @@ Usage: .venv/bin/python tools/check_iekf_constraint.py (DATASET_DIR | SCENARIO.t
 The facade defaults to the dataset's first metadata["constraint_facade_candidates"]. Prints the estimated plane
 against the true wall face (georef_fg.evaluation.planes; the model plane if the truth world is not available),
 the cross-track (east) RMSE against the truth with and without the constraint facade, the epochs it was
-active, and the trajectory's own error along the true facade normal over those epochs: the plane's points are
-placed with the estimated poses, so the plane's offset cannot be better than that error.
+active, the plane's offset at the centroid of the facade's measured points, and how far the estimated poses
+(position and orientation) move those points along the facade normal: the plane's points are placed with the
+estimated poses, so the plane's offset follows that displacement.
 
 A scenario file is simulated first (cached in results/.cache); `--effect KEY=VALUE` sets
 [simulation.world.effects] KEY of the scenario (a variant file is written beside the cache), e.g.
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from georef_fg.config import load_estimation_config
-from georef_fg.conventions import FloatArray, euler_to_matrix
+from georef_fg.conventions import FloatArray, Plane, Pose
 from georef_fg.estimators.iekf import IEKF
 from georef_fg.io.dataset import load_dataset
 from georef_fg.pipeline import epoch_interval, get_assigner, make_context, prepare_epochs
@@ -50,8 +51,6 @@ def facade_points(ds, cfg, epochs, fid: str, step: int = 5) -> list[tuple[int, F
     the points the scanner actually measures on this facade (empty without truth)."""
     if ds.truth is None:
         return []
-    from georef_fg.conventions import Pose
-
     cons = cfg.constraints.model_copy(update={"facades": (fid,)})
     asg = get_assigner(ds, cfg.model_copy(update={"constraints": cons}))
     out = []
@@ -63,18 +62,12 @@ def facade_points(ds, cfg, epochs, fid: str, step: int = 5) -> list[tuple[int, F
     return out
 
 
-def _world(t: FloatArray, theta: FloatArray, pb: FloatArray) -> FloatArray:
-    return pb @ euler_to_matrix(theta).T + t
-
-
 def observed_true_plane(ds, fac_pts: list[tuple[int, FloatArray]], fid: str):
     """Plane fit of the facade's points placed with the TRUE pose: the surface the scanner actually sees of
     this facade, and the centroid of those points (world m); (None, None) without truth or points."""
     if not fac_pts:
         return None, None
-    from georef_fg.conventions import Plane
-
-    P = np.concatenate([_world(ds.truth.t[k], ds.truth.theta[k], pb) for k, pb in fac_pts])
+    P = np.concatenate([Pose(ds.truth.t[k], ds.truth.theta[k]).transform(pb) for k, pb in fac_pts])
     pl, _ = Plane.fit(P)
     return (pl if pl.n @ ds.model.facade(fid).plane.n > 0 else pl.flipped()), P.mean(axis=0)
 
@@ -84,8 +77,8 @@ def point_displacement(res, ds, fac_pts: list[tuple[int, FloatArray]], n: FloatA
     the unit normal n: position AND orientation errors, as they move the points that place the plane."""
     if not fac_pts:
         return math.nan, math.nan
-    d = [(_world(res.positions[k], res.euler_rad[k], pb) - _world(ds.truth.t[k], ds.truth.theta[k], pb)) @ n
-         for k, pb in fac_pts if k < len(res.positions)]
+    d = [(Pose(res.positions[k], res.euler_rad[k]).transform(pb) - Pose(ds.truth.t[k], ds.truth.theta[k])
+          .transform(pb)) @ n for k, pb in fac_pts if k < len(res.positions)]
     e = np.concatenate(d)
     return float(e.mean()), float(np.sqrt(np.mean(e ** 2)))
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -232,10 +232,13 @@ class _PlaneRows:
 
 class Constraints:
     """g(x) = 0 and D = dg/dx for all constraint planes: |n_c|^2 - 1 and the relation (vertical, parallel,
-    orthogonal to the reference normal m)."""
+    orthogonal to the reference normal m). `free`: plane ids of the layout without constraint rows (the IEKF's
+    model plane states, held by their prior; a live mapping the run grows)."""
 
-    def __init__(self, relation: str, reference_normal: FloatArray | None = None) -> None:
+    def __init__(self, relation: str, reference_normal: FloatArray | None = None,
+                 free: "Mapping[str, object] | frozenset" = frozenset()) -> None:
         self.relation = relation
+        self.free = free
         m = None if reference_normal is None else np.asarray(reference_normal, dtype=float)
         if relation in ("parallel", "orthogonal"):
             if m is None:
@@ -258,9 +261,6 @@ class Constraints:
     @property
     def per_plane(self) -> int:
         return 1 + self.rel_rows.shape[0]
-
-    #: plane ids without constraint rows (model plane states, held by their prior; set by the IEKF run)
-    free: "dict | frozenset" = frozenset()
 
     def constrained(self, layout: StateLayout) -> list[int]:
         """Indices of the layout's planes that carry the constraints (all but the free ones)."""
@@ -394,14 +394,14 @@ class _Run:
             self.fused = False          # the fused kernel has the "components" pose gate only: the numpy path
         self.constraint_ids = set(cfg.constraints.facades)
         self.method = cfg.constraints.method
-        self.cons = self._make_constraints(ctx)
-        self.init_epoch: dict[str, int] = {}
-        self.t_prev: float | None = None
-        # model planes as states (iekf.model_plane_sigma_m): facade id -> its model plane [n, d] (the prior)
+        # model planes as states (iekf.model_plane_sigma_m): facade id -> its model plane [n, d] (the prior);
+        # the constraints leave them out (their prior holds n)
         self.model_sigma = cfg.iekf.model_plane_sigma_m
         self.model_sigma_n = math.radians(cfg.iekf.model_plane_sigma_normal_deg)
         self.model_planes: dict[str, FloatArray] = {}
-        self.cons.free = self.model_planes                # no constraint rows for them (their prior holds n)
+        self.cons = self._make_constraints(ctx)
+        self.init_epoch: dict[str, int] = {}
+        self.t_prev: float | None = None
         if self.model_sigma is not None:
             self.fused = False                            # the fused kernel has fixed planes only
 
@@ -420,7 +420,7 @@ class _Run:
             except (KeyError, ValueError, IndexError):
                 raise ConfigError(f"reference facade '{cc.reference_facade}' not in the building model",
                                   "constraints.reference_facade") from None
-        return Constraints(cc.relation, ref)
+        return Constraints(cc.relation, ref, free=self.model_planes)
 
     # -------------------------------------------------------------------------------------------- one epoch
     def step(self, ep: Epoch) -> dict:
@@ -552,7 +552,7 @@ class _Run:
         if np.any(con_pts):
             plane_rows = _PlaneRows(asg.points_b[con_pts], state_idx[pidx[con_pts]], asg.sigma_m[con_pts])
             if model_states:                                # which rows are a constraint facade's (the flag)
-                plane_rows.con = np.asarray([kinds[j] == "constraint" for j in pidx[con_pts]], dtype=bool)
+                plane_rows.con = (np.asarray(kinds, dtype=object) == "constraint")[pidx[con_pts]]
         point_plane = np.concatenate([pidx[fixed_mask], pidx[con_pts]])
         return fixed, plane_rows, point_plane
 

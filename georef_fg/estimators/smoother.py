@@ -225,7 +225,7 @@ def build_problem(epochs: Sequence[Epoch], ctx: EstimationContext, assignments: 
                 g.add(b.motion_factor(k, dt))
         rest, ep_rest = asg, ep
         if vectorise and asg.n_points:
-            if not b.constraint_ids and not b.model_planes and "constraint" not in asg.plane_kind:
+            if not b.has_plane_variables(asg):
                 fixed = None                                  # every plane is fixed (no plane variable)
             else:
                 fixed_plane = np.array([not b.is_plane_variable(pid, kind)

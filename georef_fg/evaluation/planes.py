@@ -177,7 +177,9 @@ class FacadeTruth:
         self._mesh = (np.asarray(mesh.vertices, float), np.asarray(mesh.triangles, dtype=np.int64))
 
     def model_plane(self, facade_id: str):
-        """The model's plane of the facade (after plane(): the dataset is loaded), or None."""
+        """The model's plane of the facade, or None (not simulated, facade unknown)."""
+        if not self._loaded:
+            self._load()
         if self._ds is None:
             return None
         try:
@@ -225,10 +227,9 @@ def evaluate_model_planes(entry: dict[str, Any], truth: FacadeTruth) -> None:
     errs, trues = [], []
     for fid, e in (entry.get("planes") or {}).items():
         e.pop("true_shift_m", None), e.pop("shift_error_m", None)
-        tp = truth.plane(fid)
-        if tp is None or truth.model_plane(fid) is None:
+        tp, mp = truth.plane(fid), truth.model_plane(fid)
+        if tp is None or mp is None:
             continue
-        mp = truth.model_plane(fid)
         ts = float(np.asarray(mp.n, float) @ tp.centroid - mp.d)
         e["true_shift_m"] = ts
         e["shift_error_m"] = float(e["shift_m"]) - ts

@@ -181,6 +181,12 @@ class GraphBuilder:
     def is_constraint(self, plane_id: str, kind: str) -> bool:
         return kind == "constraint" or plane_id in self.constraint_ids
 
+    def has_plane_variables(self, asg: Assignment) -> bool:
+        """Whether any plane of the assignment is (or may be) a plane variable: model planes are variables,
+        or a constraint facade is configured or marked in it."""
+        return self.model_planes or "constraint" in asg.plane_kind or (
+            bool(self.constraint_ids) and not self.constraint_ids.isdisjoint(asg.plane_ids))
+
     def is_plane_variable(self, plane_id: str, kind: str) -> bool:
         """A plane variable in the graph: a constraint facade, or (graph.model_plane_sigma_m) a model facade;
         the rest (DTM cells; model facades without the option) are fixed planes."""
@@ -205,10 +211,8 @@ class GraphBuilder:
         xk = X(k)
         if asg.n_points:
             kinds = asg.plane_kind
-            has_constraint = self.model_planes or "constraint" in kinds or (
-                bool(self.constraint_ids) and not self.constraint_ids.isdisjoint(asg.plane_ids))
             pidx = np.asarray(asg.plane_index)
-            if self.kernel == "none" and not has_constraint:
+            if self.kernel == "none" and not self.has_plane_variables(asg):
                 g.add(fac.point_plane_group_factor(xk, asg.points_b, asg.normals, asg.offsets, asg.sigma_m))
             else:
                 groups = fac.group_rows(pidx, asg.n_planes)
@@ -242,15 +246,20 @@ class GraphBuilder:
             g.add(fac.euler_pose_prior_factor(xk, po.t, po.theta, s, kernel, self.k))
         return g, new
 
-    def _constraint(self, g, new, xk, pid, asg, rows, pose_guess) -> None:
+    def _coplanarity(self, g, xk, pid, asg, rows) -> tuple[int, bool]:
+        """The coplanarity factor of the rows' points with the plane variable P(pid) on (X(k), P); returns
+        (its key, whether the plane is new to this graph: then the caller adds its value and priors)."""
         first = pid not in self._planes_in_graph
         self._planes_in_graph.add(pid)
         kp = self.planes.key(pid)
-        pb = asg.points_b[rows]
-        g.add(fac.coplanarity_group_factor(xk, kp, pb, asg.sigma_m[rows], self.kernel, self.k))
+        g.add(fac.coplanarity_group_factor(xk, kp, asg.points_b[rows], asg.sigma_m[rows], self.kernel, self.k))
+        return kp, first
+
+    def _constraint(self, g, new, xk, pid, asg, rows, pose_guess) -> None:
+        kp, first = self._coplanarity(g, xk, pid, asg, rows)
         if first:
             R, t = pose_guess.rotation().matrix(), pose_guess.translation()
-            plane = fit_plane(pb @ R.T + t, asg.normals[rows[0]])
+            plane = fit_plane(asg.points_b[rows] @ R.T + t, asg.normals[rows[0]])
             new.insert(kp, fac.plane_value(plane))
             g.add(fac.plane_prior_factor(kp, plane, PLANE_PRIOR_SIGMA_NORMAL_RAD, PLANE_PRIOR_SIGMA_D_M))
             if self.relation != "none":                  # none: the unit normal only (OrientedPlane3)
@@ -260,10 +269,7 @@ class GraphBuilder:
         """A model facade as a plane variable: its points' coplanarity factor on (X(k), P(f)) and, the first time,
         the variable at the model plane with the prior N(model plane, sigma_normal^2 (2), sigma_m^2) -- the
         LoD-2 model's accuracy; no relation factor (true walls lean)."""
-        first = pid not in self._planes_in_graph
-        self._planes_in_graph.add(pid)
-        kp = self.planes.key(pid)
-        g.add(fac.coplanarity_group_factor(xk, kp, asg.points_b[rows], asg.sigma_m[rows], self.kernel, self.k))
+        kp, first = self._coplanarity(g, xk, pid, asg, rows)
         if first:
             plane = self.model_plane_priors.get(pid)
             if plane is None:
